@@ -66,8 +66,8 @@ from types import MappingProxyType
 
 import numpy as np
 
-from swarm import keys, schemas
-from swarm.schemas import GliderFix, ObservationBatch, SchemaError
+from swarm.wire import keys, schemas
+from swarm.wire.schemas import GliderFix, ObservationBatch, SchemaError
 
 __all__ = [
     "GLIDER_ID_BASE",

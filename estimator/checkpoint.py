@@ -7,7 +7,7 @@ which the next clustering starts from and is renumbered to), the assembler's sta
 to go on (the tracked particle ids, how many snapshots were handed on since the
 reference), the world time of the last snapshot fused, and the latest published
 CoherentSets. Open (unreleased) times are not kept: a resumed service asks the sensors
-for every message after that world time (robots.history) and assembles them again.
+for every message after that world time (swarm.wire.history) and assembles them again.
 
 Derived matrices are not stored but rebuilt from the reference and the landmark order
 (the Nystrom features are n x m: 16 MB at 20,000 particles, where the rest of the state
@@ -52,7 +52,7 @@ import msgpack
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from swarm.schemas import CoherentSets, SchemaError
+from swarm.wire.schemas import CoherentSets, SchemaError
 
 from .accumulator import RunningMean
 from .assembly import SnapshotAssembler, time_key

@@ -1,7 +1,7 @@
 """Coherent sets of a crowd: the protocol that feeds pedestrian tracks to the estimator.
 
 Pure functions and small state objects, no zenoh: ``swarm crowd`` (estimator.crowd_cli)
-runs them on a recorded sequence, ``swarm crowd-live`` (estimator.crowd_live) on
+runs them on a recorded sequence, ``swarm crowd-live`` (estimator.services.crowd_live) on
 observations arriving over zenoh, and both give the same sets for the same data.
 
 The problem. The paper runs its pedestrian case on "116 pedestrians over 51 time steps"
@@ -366,7 +366,7 @@ def window_from_bins(bins: list[tuple[int, dict[int, _Track]]], bin_seconds: flo
 
 
 def sequence_window(sequence, settings: CrowdSettings) -> CrowdWindow:
-    """The protocol's single window of a :class:`robots.pedestrians.PedestrianSequence`:
+    """The protocol's single window of a :class:`swarm.wire.pedestrians.PedestrianSequence`:
     ``settings.steps`` bins of ``settings.stride`` annotation steps from annotation step
     ``settings.start``."""
     if settings.start % settings.stride:

@@ -3,7 +3,7 @@
     swarm crowd --data ../shared/data/eth_biwi/hotel --out results/crowd_hotel.json \\
         --figure docs/crowd_hotel.png
 
-Reads a sequence folder in the ETH/BIWI format (robots.pedestrians), runs the protocol of
+Reads a sequence folder in the ETH/BIWI format (swarm.wire.pedestrians), runs the protocol of
 estimator.crowd on its single window (by default the paper's 51 steps of 4.8 s from the
 start), infers the regions (estimator.regions), scores the sets against the dataset's
 ``groups.txt``, and then (unless ``--no-online``) runs the online estimate with
@@ -421,7 +421,7 @@ def _draw_online(ax_kinds, ax_groups, estimates: list[CrowdEstimate], series) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from robots.pedestrians import load_sequence
+    from swarm.wire.pedestrians import load_sequence
 
     try:
         settings = settings_from_args(args)

@@ -47,7 +47,7 @@ last snapshot fused) after the reference, every ``--checkpoint-every`` snapshots
 at exit, from a thread of its own, atomically. Started with a checkpoint file that exists,
 it refuses a damaged or mismatched one (exit 1, the file named in the error) and otherwise
 resumes: it subscribes, waits (at most ``--history-wait`` s) until every live observer and
-glider has been heard live, then asks their history queryables (robots.history) for every
+glider has been heard live, then asks their history queryables (swarm.wire.history) for every
 message after the checkpoint's time and replays them before any live data:
 
 - the replay is assembled by world time: each time's messages, in source order, are
@@ -90,9 +90,9 @@ from typing import Any
 import numpy as np
 from sklearn.base import clone
 
-from robots.history import AFTER_PARAMETER
-from swarm import keys, schemas
-from swarm.schemas import CoherentSets, SchemaError, SetsQuery, SetsReply
+from swarm.wire import keys, schemas
+from swarm.wire.history import AFTER_PARAMETER
+from swarm.wire.schemas import CoherentSets, SchemaError, SetsQuery, SetsReply
 
 from .assembly import (
     GLIDER_ID_BASE,
@@ -476,7 +476,7 @@ class FusionService:
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        from swarm.presence import PresenceWatcher, declare_presence
+        from swarm.wire.presence import PresenceWatcher, declare_presence
 
         session = self.session
         self._publisher = session.declare_publisher(keys.FUSION_SETS_KEY, encoding=schemas.ENCODING)
@@ -514,7 +514,7 @@ class FusionService:
         """Every message the live sources' histories hold after world time ``after``."""
         import zenoh
 
-        from swarm.presence import live_processes
+        from swarm.wire.presence import live_processes
 
         sources = {
             str(p) for p in live_processes(self.session, timeout=2.0) if p.role in SOURCE_ROLES
@@ -996,7 +996,7 @@ def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", default="fusion", help="presence id (default: fusion)")
     est = parser.add_argument_group("estimator")
@@ -1108,8 +1108,8 @@ def _json_default(value: object) -> object:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
-    from swarm.node import SessionError, StopSignal, open_session, run_until_signal
+    from swarm.wire.config import ConfigError, zenoh_config
+    from swarm.wire.session import SessionError, StopSignal, open_session, run_until_signal
 
     try:
         keys.validate_id(args.id, "--id")

@@ -35,7 +35,7 @@ from planner.strategy import NAV_WAYPOINT, local_item
 from robots import boat
 from robots.boat import BoatState
 from robots.flows import Flow
-from swarm.mavlink import MissionItem, mavlink
+from swarm.wire.mavlink import MissionItem, mavlink
 
 __all__ = [
     "NEIGHBOURS",

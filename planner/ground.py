@@ -25,7 +25,7 @@ vehicle keeps its old mission until the new one is complete in any case. The def
 (1 s, 15 retries) finish 16-item transfers at 30% loss each way (tests/planner/
 test_lossy_link.py; ``LossyLink`` is the test transport).
 
-Signing: ``MavutilLink`` and ``ZenohLink`` take a ``signing_key`` (swarm.signing): they
+Signing: ``MavutilLink`` and ``ZenohLink`` take a ``signing_key`` (swarm.wire.signing): they
 sign all they send and drop (and count in ``rejections``) every frame not signed with
 that key, so a forged ACK or request is never obeyed. Timeouts then say what was refused.
 
@@ -46,8 +46,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from swarm.mavlink import Codec, Message, MissionItem, connect, enum_name, mavlink, renumber
-from swarm.signing import SigningKey, Verifier
+from swarm.wire.mavlink import Codec, Message, MissionItem, connect, enum_name, mavlink, renumber
+from swarm.wire.signing import SigningKey, Verifier
 
 if TYPE_CHECKING:
     import zenoh
@@ -462,7 +462,7 @@ class ZenohLink:
         *,
         signing_key: SigningKey | None = None,
     ):
-        from swarm import keys
+        from swarm.wire import keys
 
         self.codec = Codec(system, component, signing_key=signing_key)
         self._decoder = Codec(system, component)

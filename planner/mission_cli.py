@@ -13,7 +13,7 @@ URL is any pymavlink URL (``udpin:HOST:PORT`` listens for a vehicle sending ther
 listening there; ``tcp:HOST:PORT``; a serial device), or ``zenoh:BOAT_ID`` for a boat's
 MAVLink keys through a zenoh router (the standard zenoh flags). FILE is "QGC WPL 110"
 (``.waypoints``, ``.txt``, ...) or QGroundControl ``.plan``, by extension.
-``--signing-key KEYFILE`` signs with that MAVLink 2 key (swarm.signing; the boat's, as
+``--signing-key KEYFILE`` signs with that MAVLink 2 key (swarm.wire.signing; the boat's, as
 given to ``swarm boat --signing-key``) and ignores frames not signed with it.
 
 The command waits for the vehicle's HEARTBEAT (``--wait`` s; ``--system-id`` picks one
@@ -31,7 +31,7 @@ from contextlib import ExitStack
 
 from planner import ground
 from planner.mission_files import Mission, MissionFileError, read_mission, write_mission
-from swarm.signing import SigningKey, SigningKeyError, load_key
+from swarm.wire.signing import SigningKey, SigningKeyError, load_key
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ ZENOH_SCHEME = "zenoh:"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
@@ -69,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     common.add_argument(
         "--signing-key",
         metavar="FILE",
-        help="MAVLink 2 signing key file (swarm.signing): sign what is sent, accept only "
+        help="MAVLink 2 signing key file (swarm.wire.signing): sign what is sent, accept only "
         "frames signed with it (default: no signing)",
     )
     common.add_argument(
@@ -102,9 +102,9 @@ def _open_link(
     args: argparse.Namespace, stack: ExitStack, signing_key: SigningKey | None
 ) -> ground.Link:
     if args.url.startswith(ZENOH_SCHEME):
-        from swarm import keys
-        from swarm.config import zenoh_config
-        from swarm.node import open_session
+        from swarm.wire import keys
+        from swarm.wire.config import zenoh_config
+        from swarm.wire.session import open_session
 
         boat_id = keys.validate_id(args.url[len(ZENOH_SCHEME) :], "boat id")
         session = stack.enter_context(open_session(zenoh_config(args)))
@@ -118,9 +118,9 @@ def _open_link(
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError
-    from swarm.keys import KeyExprError
-    from swarm.node import SessionError
+    from swarm.wire.config import ConfigError
+    from swarm.wire.keys import KeyExprError
+    from swarm.wire.session import SessionError
 
     mission: Mission | None = None
     signing_key: SigningKey | None = None

@@ -1,6 +1,6 @@
 """Mission files: "QGC WPL 110" plain text and QGroundControl ``.plan`` JSON.
 
-Both hold the same thing, a list of MAVLink mission items (``swarm.mavlink.MissionItem``:
+Both hold the same thing, a list of MAVLink mission items (``swarm.wire.mavlink.MissionItem``:
 frame, command, param1..4, x/y/z, current, autocontinue), so a mission read from one can
 be written to the other. x/y are what the frame says: latitude/longitude in degrees in
 the global frames (3, the older 6, ...), metres north/east in MAV_FRAME_LOCAL_NED (1),
@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from swarm.mavlink import GLOBAL_FRAMES, MissionItem, mavlink, renumber
+from swarm.wire.mavlink import GLOBAL_FRAMES, MissionItem, mavlink, renumber
 
 WPL_HEADER = "QGC WPL 110"
 WPL_EXTENSIONS = (".waypoints", ".txt", ".mission", ".wpl")

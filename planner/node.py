@@ -58,15 +58,15 @@ from planner.supervisor import MissionSupervisor, Telemetry, TelemetryReader
 from planner.tracks import TrackBook
 from robots import flows
 from robots.boat_node import default_system_id
-from swarm import keys, schemas
-from swarm.evaluation import mission_summary
-from swarm.mavlink import MissionItem
-from swarm.signing import SigningKey, SigningKeyError, load_key_directory
+from swarm.app.evaluation import mission_summary
+from swarm.wire import keys, schemas
+from swarm.wire.mavlink import MissionItem
+from swarm.wire.signing import SigningKey, SigningKeyError, load_key_directory
 
 if TYPE_CHECKING:
     import zenoh
 
-    from swarm.presence import PresenceWatcher
+    from swarm.wire.presence import PresenceWatcher
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +151,7 @@ class BoatAgent:
         mission_timeout: float = DEFAULT_TIMEOUT,
         mission_retries: int = DEFAULT_RETRIES,
     ):
-        from swarm.presence import Process
+        from swarm.wire.presence import Process
 
         self.task, self.goal, self.sets, self.params = task, goal, sets, params
         self.presence, self.stop = presence, stop
@@ -369,7 +369,7 @@ def wait_for_sets(book: TrackBook, sets_time: float, wait: float, stop: Stopper)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", default="planner", help="presence id (default: planner)")
     parser.add_argument(
@@ -434,7 +434,7 @@ def _check(args: argparse.Namespace) -> list[BoatTask]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
+    from swarm.wire.config import ConfigError, zenoh_config
 
     try:
         tasks = _check(args)
@@ -469,8 +469,8 @@ def serve(
     stop: threading.Event | None = None,
 ) -> int:
     """Run the planner until every mission ended (0), or 1 without sets or a session."""
-    from swarm.node import SessionError, StopSignal, open_session
-    from swarm.presence import PresenceWatcher, declare_presence
+    from swarm.wire.presence import PresenceWatcher, declare_presence
+    from swarm.wire.session import SessionError, StopSignal, open_session
 
     with StopSignal(event=stop) as stopper, ExitStack() as stack:
         try:

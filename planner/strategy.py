@@ -17,7 +17,7 @@ to a list of standard MAVLink mission items:
   model's timing is not the true flow's, so the ground station ends the drift
   (``EscapeRule``) when the boat's telemetry puts it within ``escape_radius`` of the goal
   and upstream of it, or within ``outer_radius`` once the drift closes on the goal slower
-  than ``min_closing``, by MISSION_SET_CURRENT to the escape item (planner.navigate.execute
+  than ``min_closing``, by MISSION_SET_CURRENT to the escape item (swarm.app.navigate.execute
   simulates that); the timeout is the fallback;
 - the escape: ``MAV_CMD_NAV_WAYPOINT`` (16) at the goal, param2 = the goal radius.
 
@@ -54,7 +54,7 @@ from scipy.spatial import cKDTree
 
 from robots import boat
 from robots.boat import BoatState
-from swarm.mavlink import MissionItem, mavlink
+from swarm.wire.mavlink import MissionItem, mavlink
 
 __all__ = [
     "LOCAL_NED",

@@ -7,7 +7,7 @@ and the boat's own energy accounting from the NAMED_VALUE_FLOAT group that follo
 position report (``effort``, ``motor_s``, then ``sim_t``, its simulated clock: the group
 is complete when ``sim_t`` arrives, and only then is a new Telemetry returned).
 
-``MissionSupervisor`` judges the mission as it is flown, the way planner.navigate.execute
+``MissionSupervisor`` judges the mission as it is flown, the way swarm.app.navigate.execute
 does in simulation: the boat has *reached* the goal once it is within ``radius`` of it,
 has *failed* once ``deadline`` simulated seconds pass first (or its mission completes
 away from the goal), and while it drifts in a MAV_CMD_NAV_LOITER_TIME item with an item
@@ -29,8 +29,8 @@ import numpy as np
 from planner.strategy import EscapeRule, mission_positions
 from robots import boat
 from robots.boat import BoatState
-from swarm.mavlink import Message, MissionItem, mavlink
-from swarm.schemas import MissionStatus
+from swarm.wire.mavlink import Message, MissionItem, mavlink
+from swarm.wire.schemas import MissionStatus
 
 __all__ = ["MissionSupervisor", "Telemetry", "TelemetryReader"]
 

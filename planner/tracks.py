@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from planner.strategy import SetTracks
-from swarm.schemas import CoherentSets
+from swarm.wire.schemas import CoherentSets
 
 __all__ = ["TrackBook"]
 

@@ -43,9 +43,9 @@ from robots.boat import BoatLimits, BoatState
 from robots.flows import Flow
 from robots.mavlink_vehicle import GeoOrigin, MavlinkVehicle, Outbound, VehicleConfig
 from robots.world import FLOW_NAMES, make_flow
-from swarm import keys
-from swarm.mavlink import Codec, Message, connect, mavlink
-from swarm.signing import load_key
+from swarm.wire import keys
+from swarm.wire.mavlink import Codec, Message, connect, mavlink
+from swarm.wire.signing import load_key
 
 if TYPE_CHECKING:
     import zenoh
@@ -208,7 +208,7 @@ class ZenohPort:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", required=True, help="boat id (one key chunk), e.g. 1")
     parser.add_argument(
@@ -291,7 +291,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
+    from swarm.wire.config import ConfigError, zenoh_config
 
     try:
         boat_id = keys.validate_id(args.id, "boat id")
@@ -357,7 +357,7 @@ def serve(
     stop: threading.Event | None = None,
 ) -> int:
     """Run the boat until SIGINT/SIGTERM (or ``stop``): 0, or 1 if a link cannot be opened."""
-    from swarm.node import SessionError, StopSignal, open_session
+    from swarm.wire.session import SessionError, StopSignal, open_session
 
     with StopSignal(event=stop) as stopper, ExitStack() as stack:
         ports: list[MavutilPort | ZenohPort] = []
@@ -377,7 +377,7 @@ def serve(
                 log.warning("no zenoh router reachable, serving MAVLink only: %s", exc)
                 zenoh_state = "unreachable"
             else:
-                from swarm.presence import declare_presence
+                from swarm.wire.presence import declare_presence
 
                 token = declare_presence(session, ROLE, boat_id)
                 stack.callback(token.undeclare)

@@ -34,10 +34,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robots import flows
-from robots.history import History
 from robots.observer import add_history_arguments, history_from_args, sensor_rng, serve_sensor
 from robots.world import FLOW_NAMES, LatestPayload, Rejections, make_flow
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
+from swarm.wire.history import History
 
 if TYPE_CHECKING:
     import zenoh
@@ -198,7 +198,7 @@ class Glider:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", required=True, help="glider id (one key chunk)")
     parser.add_argument("--flow", required=True, choices=FLOW_NAMES, help="flow model")
@@ -222,8 +222,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
-    from swarm.node import SessionError
+    from swarm.wire.config import ConfigError, zenoh_config
+    from swarm.wire.session import SessionError
 
     try:
         glider = Glider(

@@ -34,7 +34,7 @@ The mission protocol (vehicle side, https://mavlink.io/en/services/mission.html)
   refused (MAV_MISSION_UNSUPPORTED), their downloads are empty.
 - Signing: with ``VehicleConfig.signing_key`` only MAVLink 2 frames signed with that key
   are obeyed; unsigned, wrongly signed, replayed and stale frames are counted in
-  ``rejections`` by reason and ignored (swarm.signing.Verifier, which checks the
+  ``rejections`` by reason and ignored (swarm.wire.signing.Verifier, which checks the
   signature before the timestamp). The process signs what the vehicle sends.
 - Telemetry: HEARTBEAT at 1 Hz (MAV_TYPE_SURFACE_BOAT, MAV_AUTOPILOT_GENERIC, component
   1), HOME_POSITION with it, MISSION_CURRENT at 1 Hz and on every change,
@@ -74,7 +74,7 @@ from typing import ClassVar
 from robots import boat
 from robots.boat import BoatLimits, BoatState, Command, Pursuit
 from robots.world import Rejections
-from swarm.mavlink import (
+from swarm.wire.mavlink import (
     GLOBAL_FRAMES,
     LOCAL_FRAMES,
     MISSION_FRAME,
@@ -83,7 +83,7 @@ from swarm.mavlink import (
     enum_name,
     mavlink,
 )
-from swarm.signing import SigningKey, Verifier
+from swarm.wire.signing import SigningKey, Verifier
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +164,7 @@ class VehicleConfig:
     (longer than the ground side's whole budget for that ACK: 16 tries of 1 s)."""
     download_memory: float = 60.0
     signing_key: SigningKey | None = field(default=None, repr=False)
-    """With a key, only MAVLink 2 frames signed with it are obeyed (swarm.signing);
+    """With a key, only MAVLink 2 frames signed with it are obeyed (swarm.wire.signing);
     None (the default) accepts every frame, as before."""
 
     def __post_init__(self) -> None:
@@ -457,7 +457,7 @@ class MavlinkVehicle:
         """React to one decoded message that came in on ``link``.
 
         With a signing key, a message whose frame is not signed with it (or is a replay) is
-        counted in ``rejections`` under the reason (swarm.signing.REASONS) and ignored.
+        counted in ``rejections`` under the reason (swarm.wire.signing.REASONS) and ignored.
         """
         kind = msg.get_type()
         if self.verifier is not None:

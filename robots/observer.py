@@ -26,7 +26,7 @@ it then runs at most TRUTH_QUEUE world steps late, within the fusion's default w
 5 reported times, so its batches are still merged rather than dropped as late. Malformed truths are
 counted and logged by reason, never fatal.
 
-History. The observer keeps its last published batches (robots.history.History: at most
+History. The observer keeps its last published batches (swarm.wire.history.History: at most
 ``--history`` batches and ``--history-mb`` MiB, the oldest dropped first; 0 turns it off)
 and serves them on ``fleet/observer/<id>/history`` (:class:`HistoryServer`): a fusion
 service that resumes from a checkpoint asks for every batch after the checkpoint's world
@@ -50,7 +50,6 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robots import flows
-from robots.history import AFTER_PARAMETER, DEFAULT_BYTES, DEFAULT_ITEMS, History, parse_after
 from robots.world import (
     FLOW_NAMES,
     TRUTH_POLL,
@@ -60,7 +59,8 @@ from robots.world import (
     make_flow,
     subscribe_truth,
 )
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
+from swarm.wire.history import AFTER_PARAMETER, DEFAULT_BYTES, DEFAULT_ITEMS, History, parse_after
 
 if TYPE_CHECKING:
     import zenoh
@@ -411,8 +411,8 @@ def serve_sensor(
     With ``history``, every message published is kept there and served on
     ``history_key``. ``ready`` logs that the sensor is up.
     """
-    from swarm.node import StopSignal, open_session
-    from swarm.presence import declare_presence
+    from swarm.wire.presence import declare_presence
+    from swarm.wire.session import StopSignal, open_session
 
     published = 0
     dropped = 0
@@ -461,7 +461,7 @@ def serve_sensor(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", required=True, help="observer id (one key chunk)")
     parser.add_argument(
@@ -527,8 +527,8 @@ def settings_from_args(args: argparse.Namespace) -> ObserverSettings:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
-    from swarm.node import SessionError
+    from swarm.wire.config import ConfigError, zenoh_config
+    from swarm.wire.session import SessionError
 
     try:
         settings = settings_from_args(args)

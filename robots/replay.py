@@ -1,6 +1,6 @@
 """`swarm replay`: an aerial observer that replays a recorded pedestrian sequence.
 
-It reads a sequence folder in the ETH/BIWI format (robots.pedestrians) and publishes
+It reads a sequence folder in the ETH/BIWI format (swarm.wire.pedestrians) and publishes
 each annotated frame as an ObservationBatch on ``fleet/observer/<id>/observations``, in
 frame time: frame i goes out ``(t_i - t_start) / speed`` seconds after the first one
 (``--speed 1`` is real time, ``--speed 50`` fifty times faster). ``t`` in each batch is
@@ -38,8 +38,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from robots.observer import FieldOfView, check_field_of_view, check_rates, observe, sensor_rng
-from robots.pedestrians import PedestrianSequence
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
+from swarm.wire.pedestrians import PedestrianSequence
 
 if TYPE_CHECKING:
     import zenoh
@@ -145,7 +145,7 @@ class Replay:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--data", type=Path, required=True, metavar="DIR", help="sequence folder")
     parser.add_argument("--id", required=True, help="observer id (one key chunk)")
@@ -192,9 +192,9 @@ def _wait_targets(items: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from robots.pedestrians import load_sequence
-    from swarm.config import ConfigError, zenoh_config
-    from swarm.node import SessionError
+    from swarm.wire.config import ConfigError, zenoh_config
+    from swarm.wire.pedestrians import load_sequence
+    from swarm.wire.session import SessionError
 
     try:
         settings = ReplaySettings(
@@ -237,8 +237,8 @@ def serve(
     processes waited for did not come."""
     import zenoh
 
-    from swarm.node import StopSignal, open_session
-    from swarm.presence import declare_presence
+    from swarm.wire.presence import declare_presence
+    from swarm.wire.session import StopSignal, open_session
 
     oid = replay.settings.observer_id
     published = 0
@@ -285,7 +285,7 @@ def serve(
 
 
 def _wait_for(session, publisher, waits, timeout: float, stopper) -> bool:
-    from swarm.presence import PresenceWatcher, Process
+    from swarm.wire.presence import PresenceWatcher, Process
 
     wanted = {Process(role, pid) for role, pid in waits}
     deadline = time.monotonic() + timeout

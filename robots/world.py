@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from robots import flows
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
 
 if TYPE_CHECKING:
     import zenoh
@@ -368,7 +368,7 @@ class World:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", default="world", help="presence id (default: world)")
     parser.add_argument("--flow", required=True, choices=FLOW_NAMES, help="flow model")
@@ -400,8 +400,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
-    from swarm.node import SessionError
+    from swarm.wire.config import ConfigError, zenoh_config
+    from swarm.wire.session import SessionError
 
     try:
         settings = WorldSettings(
@@ -428,8 +428,8 @@ def run(args: argparse.Namespace) -> int:
 
 def serve(world: World, config: zenoh.Config, *, stop: threading.Event | None = None) -> int:
     """Run ``world`` until SIGINT/SIGTERM (or ``stop``); returns 0."""
-    from swarm.node import StopSignal, open_session, run_until_signal
-    from swarm.presence import declare_presence
+    from swarm.wire.presence import declare_presence
+    from swarm.wire.session import StopSignal, open_session, run_until_signal
 
     settings = world.settings
     published = 0

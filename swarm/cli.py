@@ -15,24 +15,24 @@ import sys
 
 # name -> (module, one-line help). Order is the order of `swarm --help`.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("swarm.demo", "run the main demo end to end and write its figure"),
+    "demo": ("swarm.app.demo", "run the main demo end to end and write its figure"),
     "table1": ("estimator.table1", "reproduce Table I of the paper (double gyre, Bickley jet)"),
-    "bench": ("swarm.bench", "benchmarks (estimator, ...): measured figures as JSON"),
-    "router": ("swarm.router", "run the zenoh router the swarm's processes connect to"),
-    "certs": ("swarm.certs", "TLS certificates and access rules of a secure deployment"),
-    "ps": ("swarm.ps", "list the live processes of the swarm (presence tokens)"),
-    "up": ("swarm.launcher", "run a scenario (deploy/*.toml): start, supervise and stop it"),
+    "bench": ("swarm.app.bench", "benchmarks (estimator, ...): measured figures as JSON"),
+    "router": ("swarm.app.router", "run the zenoh router the swarm's processes connect to"),
+    "certs": ("swarm.app.certs", "TLS certificates and access rules of a secure deployment"),
+    "ps": ("swarm.app.ps", "list the live processes of the swarm (presence tokens)"),
+    "up": ("swarm.app.launcher", "run a scenario (deploy/*.toml): start, supervise and stop it"),
     "fusion": ("estimator.fusion", "fuse observations and glider fixes into coherent sets"),
     "world": ("robots.world", "simulated reality: advance particles, publish the truth"),
     "observer": ("robots.observer", "aerial observer: particles in a field of view"),
     "glider": ("robots.glider", "drifter carried by the flow: position and velocity fixes"),
     "boat": ("robots.boat_node", "surface vehicle in the flow with a MAVLink 2 autopilot"),
     "mission": ("planner.mission_cli", "upload/download/clear a vehicle's MAVLink mission"),
-    "signing": ("swarm.signing", "MAVLink 2 signing key files: make one, check one"),
-    "navigate": ("planner.navigate", "benchmark flow-aware missions against baselines (JSON)"),
+    "signing": ("swarm.wire.signing", "MAVLink 2 signing key files: make one, check one"),
+    "navigate": ("swarm.app.navigate", "benchmark flow-aware missions against baselines (JSON)"),
     "crowd": ("estimator.crowd_cli", "coherent sets and regions of a pedestrian sequence (JSON)"),
     "replay": ("robots.replay", "aerial observer replaying a recorded pedestrian sequence"),
-    "crowd-live": ("estimator.crowd_live", "live crowd regions from observations, with forgetting"),
+    "crowd-live": ("estimator.services.crowd_live", "live crowd regions from observations, with forgetting"),
     "planner": ("planner.node", "plan, upload and follow boat missions from the coherent sets"),
 }
 

@@ -298,7 +298,7 @@ def client_config(*endpoints: str, **extra):
 
     ``extra`` maps zenoh keys (with '/' written as '__') to Python values.
     """
-    from swarm.config import make_config
+    from swarm.wire.config import make_config
 
     return make_config(
         "client",

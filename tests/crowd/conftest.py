@@ -25,7 +25,7 @@ def hotel_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def hotel(hotel_dir):
-    from robots.pedestrians import load_sequence
+    from swarm.wire.pedestrians import load_sequence
 
     return load_sequence(hotel_dir)
 

@@ -15,9 +15,9 @@ import pytest
 from conftest import swarm_command
 
 from estimator.crowd import CrowdMonitor, CrowdSettings, frames_of
-from swarm import keys, schemas
-from swarm.scenario import load as load_scenario
-from swarm.scenario import plan
+from swarm.app.scenario import load as load_scenario
+from swarm.app.scenario import plan
+from swarm.wire import keys, schemas
 
 END = 120.0
 WINDOW = 20
@@ -104,7 +104,7 @@ def test_hotel_scenario_runs_the_replay_and_the_crowd_service():
     assert observer[3] == "replay" and observer[observer.index("--wait-for") + 1] == "crowd/hotel"
     assert plans["crowd"].oneshot and plans["observer"].oneshot
     data = observer[observer.index("--data") + 1]
-    from robots.pedestrians import resolve_folder
+    from swarm.wire.pedestrians import resolve_folder
 
     assert (resolve_folder(data) / "obsmat.txt").is_file()
     # Its router port is its own among the deploy files.

@@ -1,4 +1,4 @@
-"""The CrowdRegions message (swarm.schemas) and the replay's pure part (robots.replay)."""
+"""The CrowdRegions message (swarm.wire.schemas) and the replay's pure part (robots.replay)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from robots.replay import Replay, ReplaySettings, scene_fov
-from swarm import keys, schemas
-from swarm.schemas import CrowdRegion, CrowdRegions, SchemaError
+from swarm.wire import keys, schemas
+from swarm.wire.schemas import CrowdRegion, CrowdRegions, SchemaError
 
 TRIANGLE = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
 

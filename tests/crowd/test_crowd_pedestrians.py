@@ -1,11 +1,11 @@
-"""The ETH/BIWI loader (robots.pedestrians): the real hotel file, timing, units, bad files."""
+"""The ETH/BIWI loader (swarm.wire.pedestrians): the real hotel file, timing, units, bad files."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from robots.pedestrians import (
+from swarm.wire.pedestrians import (
     Homography,
     PedestrianFormatError,
     fps_from_info,

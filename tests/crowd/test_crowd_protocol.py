@@ -23,7 +23,7 @@ from estimator.crowd import (
     sequence_window,
 )
 from estimator.regions import KINDS
-from robots.pedestrians import load_sequence
+from swarm.wire.pedestrians import load_sequence
 
 from .synthetic import three_streams, write_sequence
 

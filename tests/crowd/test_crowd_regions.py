@@ -16,7 +16,7 @@ from estimator.regions import (
     inside_polygon,
     member_motion,
 )
-from swarm import schemas
+from swarm.wire import schemas
 
 SCENE = np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
 

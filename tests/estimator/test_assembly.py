@@ -27,8 +27,8 @@ from estimator.assembly import (
 )
 from estimator.fusion import Fuser, RejectCounter, add_arguments, run, summarise_ms
 from robots.flows import DoubleGyre, advect, uniform_particles
-from swarm import keys, schemas
-from swarm.schemas import GliderFix, ObservationBatch, SchemaError
+from swarm.wire import keys, schemas
+from swarm.wire.schemas import GliderFix, ObservationBatch, SchemaError
 
 FOV = (0.0, 2.0, 0.0, 1.0)
 

@@ -27,9 +27,9 @@ from estimator.fusion import (
     make_estimator,
     run,
 )
-from robots import history
 from robots.flows import DoubleGyre, advect, uniform_particles
-from swarm.schemas import CoherentSets, ObservationBatch
+from swarm.wire import history
+from swarm.wire.schemas import CoherentSets, ObservationBatch
 
 N = 120
 

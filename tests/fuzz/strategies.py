@@ -24,7 +24,7 @@ import numpy as np
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
-from swarm import schemas
+from swarm.wire import schemas
 
 NAN, INF = math.nan, math.inf
 

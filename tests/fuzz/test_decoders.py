@@ -10,7 +10,7 @@ nothing; and valid input afterwards is still handled correctly. Decoders fuzzed:
   payload) and its SnapshotAssembler (duplicated, out-of-order, wild times);
 - the simulated observer and glider on any truth that decodes;
 - the fusion's query path (``SetsQuery`` -> ``Fuser.query``);
-- MAVLink frames (swarm.mavlink.Codec) and the boat's autopilot on any frame that decodes.
+- MAVLink frames (swarm.wire.mavlink.Codec) and the boat's autopilot on any frame that decodes.
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ from robots.flows import DoubleGyre, SingleGyre
 from robots.glider import Glider
 from robots.mavlink_vehicle import MavlinkVehicle
 from robots.observer import Observer, ObserverSettings
-from swarm import keys, schemas
-from swarm.mavlink import Codec, MissionItem, mavlink
-from swarm.schemas import SchemaError
+from swarm.wire import keys, schemas
+from swarm.wire.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.schemas import SchemaError
 
 from .strategies import (
     BAD_IDS,
@@ -379,7 +379,7 @@ def test_glider_is_not_wedged_by_a_time_jump():
 @fuzz_settings(150)
 @given(value=st.text("0123456789.e-+nainfx _E", max_size=14) | st.text(max_size=8))
 def test_history_after_parameter_is_parsed_or_refused(value):
-    from robots.history import History, parse_after
+    from swarm.wire.history import History, parse_after
 
     tried("history query")
     history = History(4, 1000)
@@ -398,7 +398,7 @@ def test_history_after_parameter_is_parsed_or_refused(value):
 def test_history_takes_any_finite_time(op):
     """No time overflows the history's key (it once killed the observer and the glider),
     and a query for a time beyond MAX_TIME is refused, so it is answered and counted."""
-    from robots.history import History, parse_after
+    from swarm.wire.history import History, parse_after
 
     with pytest.raises(ValueError, match="within"):
         parse_after("1e303")

@@ -39,10 +39,10 @@ from hypothesis import strategies as st
 
 from estimator.assembly import Rejected, decode_glider_fix, decode_observations, glider_particle_id
 from robots.flows import DoubleGyre, advect, uniform_particles
-from robots.history import parse_after
-from swarm import keys, schemas
-from swarm.benchmark import read_rss_mb
-from swarm.mavlink import Codec, MissionItem, mavlink
+from swarm.app.bench_swarm import read_rss_mb
+from swarm.wire import keys, schemas
+from swarm.wire.history import parse_after
+from swarm.wire.mavlink import Codec, MissionItem, mavlink
 
 from .strategies import bad_payloads, counted, fuzz_settings, msgpack_values, pack, tried, wire
 from .test_decoders import GCS, mavlink_streams

@@ -8,13 +8,13 @@ from datetime import datetime
 
 from conftest import DEFAULT_TIMEOUT
 
-from swarm.presence import LIVENESS_SETTINGS
+from swarm.wire.presence import LIVENESS_SETTINGS
 
 TIMEOUT = 3 * DEFAULT_TIMEOUT
 
 
 def liveness_flags() -> list[str]:
-    """``--cfg KEY:VALUE`` flags that give a process swarm.presence.LIVENESS_SETTINGS."""
+    """``--cfg KEY:VALUE`` flags that give a process swarm.wire.presence.LIVENESS_SETTINGS."""
     flags = []
     for key, value in LIVENESS_SETTINGS.items():
         flags += ["--cfg", f"{key}:{json.dumps(value)}"]

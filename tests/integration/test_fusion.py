@@ -23,8 +23,8 @@ from sklearn.metrics import adjusted_rand_score
 from estimator import OnlineCoherentSets
 from estimator.fusion import add_arguments, glider_particle_id, run
 from robots.flows import DoubleGyre, advect, uniform_particles
-from swarm import keys, schemas
-from swarm.presence import declare_presence
+from swarm.wire import keys, schemas
+from swarm.wire.presence import declare_presence
 
 pytestmark = pytest.mark.integration
 

@@ -25,7 +25,7 @@ from resilience import TIMEOUT
 from sklearn.metrics import adjusted_rand_score
 
 from estimator import checkpoint as ck
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
 
 pytestmark = pytest.mark.integration
 

@@ -11,9 +11,9 @@ import pytest
 import zenoh
 from conftest import DEFAULT_TIMEOUT
 
-from robots.history import History
 from robots.observer import HistoryServer
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
+from swarm.wire.history import History
 
 pytestmark = pytest.mark.integration
 

@@ -21,9 +21,10 @@ import pytest
 from conftest import DEFAULT_TIMEOUT, REPO_ROOT, RunningProcess, swarm_command, tcp_endpoint
 
 from robots import flows
-from swarm import evaluation, schemas
-from swarm import scenario as sc
-from swarm.launcher import Launcher
+from swarm.app import evaluation
+from swarm.app import scenario as sc
+from swarm.app.launcher import Launcher
+from swarm.wire import schemas
 
 # A service: says it is ready, prints a line with braces, exits 0 on SIGINT/SIGTERM.
 SERVICE = """
@@ -233,8 +234,8 @@ def test_a_process_that_never_gets_ready_fails_the_start(tmp_path, free_port):
 HOLDER = """
 import signal, sys, threading
 import zenoh
-from swarm.config import make_config
-from swarm.presence import declare_presence
+from swarm.wire.config import make_config
+from swarm.wire.presence import declare_presence
 signal.signal(signal.SIGINT, lambda *a: sys.exit(0))
 with zenoh.open(make_config("client", connect=[sys.argv[1]])) as session:
     token = declare_presence(session, "observer", "elsewhere")

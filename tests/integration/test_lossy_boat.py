@@ -15,8 +15,8 @@ import pytest
 from conftest import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
 
 from planner import ground
-from swarm import signing
-from swarm.mavlink import MissionItem
+from swarm.wire import signing
+from swarm.wire.mavlink import MissionItem
 
 pytestmark = pytest.mark.integration
 

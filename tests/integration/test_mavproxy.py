@@ -25,7 +25,7 @@ import pytest
 from conftest import DEFAULT_TIMEOUT, RunningProcess, pick_free_udp_port, swarm_command
 
 from planner.mission_files import Mission, read_mission, write_mission
-from swarm.mavlink import MissionItem
+from swarm.wire.mavlink import MissionItem
 
 pytestmark = pytest.mark.integration
 

@@ -27,7 +27,7 @@ from test_mavproxy import (  # noqa: F401 (mavproxy: a fixture, used by signed_m
 )
 
 from planner.mission_files import write_mission
-from swarm import signing
+from swarm.wire import signing
 
 pytestmark = pytest.mark.integration
 

@@ -201,10 +201,10 @@ def listen() -> int:
 
     import zenoh
 
-    from swarm import keys, schemas
-    from swarm.config import make_config
-    from swarm.node import StopSignal
-    from swarm.presence import PresenceWatcher
+    from swarm.wire import keys, schemas
+    from swarm.wire.config import make_config
+    from swarm.wire.presence import PresenceWatcher
+    from swarm.wire.session import StopSignal
 
     lock = threading.Lock()
 

@@ -14,7 +14,7 @@ import threading
 import pytest
 from conftest import DEFAULT_TIMEOUT, swarm_command
 
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
 
 pytestmark = pytest.mark.integration
 

@@ -9,7 +9,7 @@ import time
 import pytest
 from conftest import swarm_command
 
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
 
 pytestmark = pytest.mark.integration
 
@@ -88,7 +88,7 @@ def test_lost_boat_gets_nothing_until_it_returns_then_reaches_the_goal(
 def test_signed_missions_reach_a_boat_with_the_key_and_not_one_without(
     router, start_process, tmp_path
 ):
-    from swarm.signing import write_key_file
+    from swarm.wire.signing import write_key_file
 
     keys_dir = tmp_path / "keys"
     keys_dir.mkdir()

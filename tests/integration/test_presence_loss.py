@@ -3,7 +3,7 @@
 (SIGCONT) is back, and fused again.
 
 Real processes over loopback: router, world, two observers and the fusion, every client
-with swarm.presence.LIVENESS_SETTINGS (a 1 s transport lease: the hung process's own
+with swarm.wire.presence.LIVENESS_SETTINGS (a 1 s transport lease: the hung process's own
 lease is what the router waits for). The test's own watcher timestamps each leave; the
 measured times are printed (``pytest -s``). Waits are on events with timeouts.
 """
@@ -18,8 +18,8 @@ import pytest
 from conftest import swarm_command
 from resilience import TIMEOUT, liveness_flags
 
-from swarm import keys, schemas
-from swarm.presence import PresenceWatcher, Process
+from swarm.wire import keys, schemas
+from swarm.wire.presence import PresenceWatcher, Process
 
 pytestmark = pytest.mark.integration
 

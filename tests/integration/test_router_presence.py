@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from conftest import DEFAULT_TIMEOUT, REPO_ROOT, client_config, swarm_command, tcp_endpoint
 
-from swarm import keys, schemas
-from swarm.node import SessionError, StopSignal, open_session, run_until_signal
-from swarm.presence import PresenceWatcher, Process, declare_presence, live_processes
-from swarm.router import router_config, serve
+from swarm.app.router import router_config, serve
+from swarm.wire import keys, schemas
+from swarm.wire.presence import PresenceWatcher, Process, declare_presence, live_processes
+from swarm.wire.session import SessionError, StopSignal, open_session, run_until_signal
 
 pytestmark = pytest.mark.integration
 
@@ -26,8 +26,8 @@ pytestmark = pytest.mark.integration
 HOLDER = """
 import sys, threading
 import zenoh
-from swarm.config import make_config
-from swarm.presence import declare_presence
+from swarm.wire.config import make_config
+from swarm.wire.presence import declare_presence
 with zenoh.open(make_config("client", connect=[sys.argv[1]], shared_memory=False)) as session:
     token = declare_presence(session, "test", "holder")
     print("holding", flush=True)

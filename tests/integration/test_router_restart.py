@@ -2,9 +2,9 @@
 by itself and coherent sets flow again, without restarting any client.
 
 Real processes over loopback: router, world, observer and fusion, the processes with
-swarm.presence.LIVENESS_SETTINGS (their ``connect/retry``); the test's own subscriber
+swarm.wire.presence.LIVENESS_SETTINGS (their ``connect/retry``); the test's own subscriber
 keeps zenoh's default retry. Each process logs "zenoh: lost router" and "zenoh:
-connected to router" (swarm.node); the reconnection times are printed (``pytest -s``).
+connected to router" (swarm.wire.session); the reconnection times are printed (``pytest -s``).
 Waits are on output lines and received sets, with timeouts.
 """
 
@@ -18,8 +18,8 @@ import pytest
 from conftest import swarm_command
 from resilience import TIMEOUT, liveness_flags, logged_at
 
-from swarm import keys, schemas
-from swarm.node import watch_routers
+from swarm.wire import keys, schemas
+from swarm.wire.session import watch_routers
 
 pytestmark = pytest.mark.integration
 

@@ -20,9 +20,10 @@ import pytest
 import zenoh
 from conftest import REPO_ROOT, RunningProcess, pick_free_port, swarm_command
 
-from swarm import certs, keys
-from swarm import router as router_mod
-from swarm.config import TlsFiles, make_config
+from swarm.app import certs
+from swarm.app import router as router_mod
+from swarm.wire import keys
+from swarm.wire.config import TlsFiles, make_config
 
 pytestmark = pytest.mark.integration
 

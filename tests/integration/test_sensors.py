@@ -21,8 +21,8 @@ from conftest import DEFAULT_TIMEOUT, swarm_command
 from robots import flows
 from robots.observer import field_of_view_at
 from robots.world import World, WorldSettings
-from swarm import keys, schemas
-from swarm.presence import PresenceWatcher, Process, live_processes
+from swarm.wire import keys, schemas
+from swarm.wire.presence import PresenceWatcher, Process, live_processes
 
 pytestmark = pytest.mark.integration
 

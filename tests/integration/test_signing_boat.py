@@ -12,8 +12,8 @@ import pytest
 from conftest import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
 
 from planner.mission_files import Mission, format_wpl
-from swarm import signing
-from swarm.mavlink import MissionItem, mavlink
+from swarm.wire import signing
+from swarm.wire.mavlink import MissionItem, mavlink
 
 pytestmark = pytest.mark.integration
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from swarm import launcher
+from swarm.app import launcher
 
 pytestmark = pytest.mark.integration
 

@@ -31,7 +31,7 @@ import pytest
 from planner import ground
 from robots.boat import BoatState
 from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
-from swarm.mavlink import Codec, Message, MissionItem, mavlink
+from swarm.wire.mavlink import Codec, Message, MissionItem, mavlink
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from planner.mission_files import (
     read_mission,
     write_mission,
 )
-from swarm.mavlink import MissionItem, mavlink
+from swarm.wire.mavlink import MissionItem, mavlink
 
 NAN = math.nan
 WAYPOINT, LOITER_TIME, CHANGE_SPEED = 16, 19, 178

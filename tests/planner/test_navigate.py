@@ -8,11 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from planner import baselines, navigate, strategy
+from planner import baselines, strategy
 from planner.baselines import OracleParams, edge_cost, oracle_path, plan_oracle, plan_unaware
 from robots import flows
 from robots.boat import MAX_SPEED, BoatState
 from swarm import cli
+from swarm.app import navigate
 
 START, GOAL = navigate.WALL_PAIR
 

@@ -15,7 +15,7 @@ from planner import strategy
 from planner.strategy import EscapeRule, SetTracks, StrategyParams, choose_drift, plan_coherent
 from robots import flows
 from robots.boat import BoatState
-from swarm.mavlink import mavlink
+from swarm.wire.mavlink import mavlink
 
 WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
 LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_TIME

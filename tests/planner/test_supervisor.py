@@ -6,13 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from planner import baselines, navigate, strategy
+from planner import baselines, strategy
 from planner.supervisor import MissionSupervisor, Telemetry, TelemetryReader
 from robots import flows
 from robots.boat import BoatState
 from robots.boat_node import tick
 from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
-from swarm.mavlink import Codec, mavlink
+from swarm.app import navigate
+from swarm.wire.mavlink import Codec, mavlink
 
 DT = 0.2
 

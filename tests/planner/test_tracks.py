@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner.tracks import TrackBook
-from swarm.schemas import CoherentSets
+from swarm.wire.schemas import CoherentSets
 
 
 def sets_at(t, ids, positions, labels=None):

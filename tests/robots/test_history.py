@@ -1,4 +1,4 @@
-"""A sensor's bounded history (robots.history): the bounds, selection by world time, when
+"""A sensor's bounded history (swarm.wire.history): the bounds, selection by world time, when
 an answer is complete, a restarted world, and the ``after`` parameter. No zenoh."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ import argparse
 
 import pytest
 
-from robots.history import History, parse_after
 from robots.observer import add_history_arguments, history_from_args
+from swarm.wire.history import History, parse_after
 
 
 def filled(history, steps, size=10, dt=0.1):

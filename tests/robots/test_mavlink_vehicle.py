@@ -21,7 +21,7 @@ from robots.mavlink_vehicle import (
     VehicleConfig,
     item_target,
 )
-from swarm.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.mavlink import Codec, MissionItem, mavlink
 
 GCS, OTHER_GCS = (255, 190), (250, 190)
 TIMEOUT = 1.0

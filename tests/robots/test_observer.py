@@ -25,7 +25,7 @@ from robots.observer import (
     settings_from_args,
 )
 from robots.world import LatestPayload, PayloadQueue
-from swarm import schemas
+from swarm.wire import schemas
 
 FOV = (0.5, 1.5, 0.25, 0.75)
 BOX = ((0.0, 2.0), (0.0, 1.0))  # the double gyre's domain

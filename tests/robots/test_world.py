@@ -27,7 +27,7 @@ from robots.world import (
     run,
     truth_message,
 )
-from swarm import schemas
+from swarm.wire import schemas
 
 
 def settings(**changes) -> WorldSettings:

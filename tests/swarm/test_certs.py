@@ -18,9 +18,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from swarm import certs, keys
-from swarm import scenario as sc
-from swarm.config import ConfigError, TlsFiles, add_zenoh_arguments, make_config, zenoh_config
+from swarm.app import certs
+from swarm.app import scenario as sc
+from swarm.wire import keys
+from swarm.wire.config import ConfigError, TlsFiles, add_zenoh_arguments, make_config, zenoh_config
 
 # The checks read certificates with the cryptography package (a dependency of the project).
 cryptography = pytest.importorskip("cryptography")
@@ -538,7 +539,7 @@ def test_ensure_for_scenario_fills_the_scenarios_directory(tmp_path):
 def test_swarm_certs_defaults_to_the_secure_scenario_and_swarm_up_takes_the_directory(
     tmp_path, capsys
 ):
-    from swarm.certs import DEFAULT_SCENARIO
+    from swarm.app.certs import DEFAULT_SCENARIO
     from swarm.cli import main
 
     assert main(["certs", str(tmp_path)]) == 0

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from swarm.config import (
+from swarm.wire.config import (
     DEFAULT_ROUTER_ENDPOINT,
     ConfigError,
     add_zenoh_arguments,
@@ -169,7 +169,7 @@ def test_describe_config():
 
 def test_every_process_gets_the_liveness_settings_unless_its_file_says_otherwise(tmp_path):
     """A hung process is noticed only when ITS lease expires, so every config needs it."""
-    from swarm.presence import LEASE_MS
+    from swarm.wire.presence import LEASE_MS
 
     assert json.loads(make_config("client").get_json("transport/link/tx/lease")) == LEASE_MS
     overridden = make_config("client", extra={"transport/link/tx/lease": 5000})

@@ -1,8 +1,8 @@
 import pytest
 import zenoh
 
-from swarm import keys
-from swarm.keys import KeyExprError
+from swarm.wire import keys
+from swarm.wire.keys import KeyExprError
 
 
 def test_fixed_keys():

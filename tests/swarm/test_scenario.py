@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from robots.flows import BickleyJet
-from swarm import scenario as sc
+from swarm.app import scenario as sc
 from swarm.cli import COMMANDS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -657,6 +657,6 @@ oneshot = true
 
 def test_the_particle_cap_is_the_schemas_one():
     """Copied so that reading a scenario imports neither msgpack nor numpy: kept equal."""
-    from swarm import schemas
+    from swarm.wire import schemas
 
     assert sc.MAX_PARTICLES == schemas.MAX_PARTICLES

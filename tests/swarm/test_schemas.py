@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from swarm import schemas as S
-from swarm.schemas import (
+from swarm.wire import schemas as S
+from swarm.wire.schemas import (
     CoherentSets,
     GliderFix,
     ObservationBatch,

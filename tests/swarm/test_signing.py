@@ -1,4 +1,4 @@
-"""MAVLink 2 signing (swarm.signing), through real MAVLink bytes: pymavlink ``MAVLink``
+"""MAVLink 2 signing (swarm.wire.signing), through real MAVLink bytes: pymavlink ``MAVLink``
 objects sign frames (as MAVProxy's do, or with ``sign_outgoing``), the ``Verifier`` and
 the vehicle (robots.mavlink_vehicle) judge them. Unsigned, wrong-key, replayed, tampered
 and stale frames are refused and counted by reason; a forged far-future timestamp does
@@ -14,9 +14,9 @@ import stat
 import pytest
 
 from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
-from swarm import signing
-from swarm.mavlink import Codec, MissionItem, mavlink
-from swarm.signing import SigningKey, SigningKeyError, Verifier
+from swarm.wire import signing
+from swarm.wire.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.signing import SigningKey, SigningKeyError, Verifier
 
 NOW = 1_800_000_000.0  # a fixed wall clock (2027), seconds since 1970
 KEY = SigningKey.from_passphrase("boat-1-secret-passphrase")
@@ -162,7 +162,7 @@ def test_new_key_files_are_private_random_and_never_overwritten(tmp_path, caplog
     )
     assert "can be read by others" not in caplog.text
     first.chmod(0o644)
-    with caplog.at_level(logging.WARNING, logger="swarm.signing"):
+    with caplog.at_level(logging.WARNING, logger="swarm.wire.signing"):
         signing.load_key(first)
     assert "can be read by others (mode 644)" in caplog.text
 
@@ -182,7 +182,7 @@ def test_the_cli_makes_and_checks_key_files(tmp_path, caplog):
 
     from swarm.cli import COMMANDS
 
-    assert COMMANDS["signing"][0] == "swarm.signing"
+    assert COMMANDS["signing"][0] == "swarm.wire.signing"
     parser = argparse.ArgumentParser()
     signing.add_arguments(parser)
 
@@ -190,7 +190,7 @@ def test_the_cli_makes_and_checks_key_files(tmp_path, caplog):
         return signing.run(parser.parse_args(argv))
 
     path = tmp_path / "k.key"
-    with caplog.at_level(logging.INFO, logger="swarm.signing"):
+    with caplog.at_level(logging.INFO, logger="swarm.wire.signing"):
         assert swarm_signing("new", str(path)) == 0
         assert swarm_signing("show", str(path)) == 0
         fingerprint = signing.load_key(path).fingerprint
@@ -254,7 +254,7 @@ def test_a_forged_far_future_timestamp_does_not_lock_the_genuine_sender_out():
 
 
 def test_pymavlink_alone_is_locked_out_by_that_forgery():
-    """Why swarm.signing verifies by itself (shared/notes/mavlink.md, Signing): pymavlink
+    """Why swarm.wire.signing verifies by itself (shared/notes/mavlink.md, Signing): pymavlink
     records the forged timestamp before checking the signature. If this test starts
     failing, pymavlink has fixed it."""
     receiver = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -7,8 +7,8 @@ import argparse
 import numpy as np
 import pytest
 
-from swarm import bench, soak
-from swarm.soak import SoakSettings, kill_schedule, memory_over_time, updates_lost
+from swarm.app import bench, soak
+from swarm.app.soak import SoakSettings, kill_schedule, memory_over_time, updates_lost
 
 VICTIMS = ["fusion", "observer/sw", "observer/se", "glider/g1"]
 
@@ -49,7 +49,7 @@ def test_memory_is_followed_by_name_across_restarts():
 
 
 def test_registered_as_a_bench_target_with_its_options():
-    assert bench.TARGETS["soak"][0] == "swarm.soak"
+    assert bench.TARGETS["soak"][0] == "swarm.app.soak"
     module, parser = bench.target_parser("soak")
     args = parser.parse_args(["--minutes", "10", "--out", "x.json", "--seed", "3"])
     settings = module.settings_from_args(args)

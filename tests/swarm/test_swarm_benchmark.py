@@ -11,9 +11,9 @@ import subprocess
 import pytest
 from conftest import REPO_ROOT, swarm_command
 
-from swarm import benchmark as bm
-from swarm import scenario as sc
-from swarm.bench import TARGETS as BENCH_TARGETS
+from swarm.app import bench_swarm as bm
+from swarm.app import scenario as sc
+from swarm.app.bench import TARGETS as BENCH_TARGETS
 
 QUICK_TIMEOUT = 120.0  # generous: a loaded 2-core machine; the run takes ~12 s
 
@@ -23,7 +23,7 @@ QUICK_TIMEOUT = 120.0  # generous: a loaded 2-core machine; the run takes ~12 s
 
 
 def test_registered_as_a_bench_target():
-    assert BENCH_TARGETS["swarm"][0] == "swarm.benchmark"
+    assert BENCH_TARGETS["swarm"][0] == "swarm.app.bench_swarm"
 
 
 def test_slope_per_min_of_a_line():

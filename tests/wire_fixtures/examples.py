@@ -19,7 +19,7 @@ NAN = float("nan")
 
 
 def _schemas():
-    from swarm import schemas as S
+    from swarm.wire import schemas as S
 
     return S
 
@@ -121,7 +121,7 @@ def message_examples() -> dict[str, bytes]:
 
 def mavlink_examples() -> dict[str, bytes]:
     """name -> MAVLink 2 frames as our Codec encodes them (mission items, acks, telemetry)."""
-    from swarm.mavlink import Codec, MissionItem, mavlink
+    from swarm.wire.mavlink import Codec, MissionItem, mavlink
 
     codec = Codec(system=1, component=1)
     waypoint = MissionItem(

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from .examples import HERE, GROUPS, read_fixture
+from .examples import GROUPS, HERE, read_fixture
 
 
 @pytest.mark.parametrize("group", sorted(GROUPS))

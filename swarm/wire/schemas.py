@@ -39,7 +39,7 @@ from typing import Any, ClassVar, Self
 import msgpack
 import numpy as np
 
-from swarm import keys
+from swarm.wire import keys
 
 SCHEMA_VERSION = 1
 ENCODING = "application/msgpack"

@@ -259,7 +259,7 @@ def glider_fix_key(glider_id: str) -> str:
 
 def observer_history_key(observer_id: str) -> str:
     """``fleet/observer/<id>/history``: the observer's history queryable. Query
-    ``<key>?after=<world time>`` (robots.history.AFTER_PARAMETER): one reply per batch, as
+    ``<key>?after=<world time>`` (swarm.wire.history.AFTER_PARAMETER): one reply per batch, as
     published, oldest first; an error reply says the history no longer reaches back."""
     return OBSERVER_HISTORY.key(id=observer_id)
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from swarm.app import REPO_ROOT
+
 SCENARIOS = {
     "tank": Path("deploy/tank.toml"),
     "double_gyre": Path("deploy/double_gyre.toml"),
@@ -30,11 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm import launcher
+    from swarm.app import launcher
 
     args.out.mkdir(parents=True, exist_ok=True)
     up = argparse.Namespace(
-        scenario=Path(__file__).resolve().parent.parent / SCENARIOS[args.scenario],
+        scenario=REPO_ROOT / SCENARIOS[args.scenario],
         duration=None,
         summary=args.out / f"demo_{args.scenario}_summary.json",
         figure=args.out / f"demo_{args.scenario}.png",

@@ -61,7 +61,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from swarm import keys
+from swarm.app import DEPLOY, REPO_ROOT
+from swarm.wire import keys
 
 log = logging.getLogger(__name__)
 
@@ -242,7 +243,7 @@ def ensure_for_scenario(scenario: Any, *, renew: bool = False) -> Report:
     """``ensure_certificates`` for every identity of a ``[security]`` scenario, in its
     ``certs`` directory, for its router's host names; also writes the router's rules to
     ``<certs>/access_control.json5`` (for a router run by hand)."""
-    from swarm import scenario as scenario_mod
+    from swarm.app import scenario as scenario_mod
 
     security = scenario.security
     if security is None:
@@ -620,7 +621,7 @@ def _presence(identity: Identity) -> str:
 # CLI
 
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "deploy" / "secure.toml"
+DEFAULT_SCENARIO = DEPLOY / "secure.toml"
 """The repository's secure scenario: whose processes `swarm certs DIR` certifies by default."""
 
 
@@ -632,7 +633,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE.toml",
         help="one certificate per process of this scenario (and its [security] extra); "
         f"also writes DIR/{ACL_FILE}, the router's access control (default, without "
-        f"--names: {DEFAULT_SCENARIO.relative_to(DEFAULT_SCENARIO.parents[1])})",
+        f"--names: {DEFAULT_SCENARIO.relative_to(REPO_ROOT)})",
     )
     parser.add_argument(
         "--names",
@@ -658,7 +659,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm import scenario as scenario_mod
+    from swarm.app import scenario as scenario_mod
 
     try:
         identities: list[Identity] = []

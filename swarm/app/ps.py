@@ -12,11 +12,11 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from swarm.config import ConfigError, add_zenoh_arguments, zenoh_config
-from swarm.keys import KeyExprError, validate_id
+from swarm.wire.config import ConfigError, add_zenoh_arguments, zenoh_config
+from swarm.wire.keys import KeyExprError, validate_id
 
 if TYPE_CHECKING:
-    from swarm.presence import Process
+    from swarm.wire.presence import Process
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +37,8 @@ def format_table(processes: Sequence[Process]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.node import SessionError, open_session
-    from swarm.presence import live_processes
+    from swarm.wire.presence import live_processes
+    from swarm.wire.session import SessionError, open_session
 
     try:
         if args.role is not None:

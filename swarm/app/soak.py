@@ -75,9 +75,11 @@ from typing import IO, Any
 import msgpack
 import numpy as np
 
-from swarm import benchmark, keys
-from swarm import scenario as scenario_mod
-from swarm.scenario import ProcessPlan, Scenario
+from swarm.app import REPO_ROOT
+from swarm.app import bench_swarm as benchmark
+from swarm.app import scenario as scenario_mod
+from swarm.app.scenario import ProcessPlan, Scenario
+from swarm.wire import keys
 
 log = logging.getLogger(__name__)
 
@@ -365,7 +367,7 @@ class Soak:
         self.victims = [n for n, p in self.plans.items() if p.role in roles]
         self.schedule = kill_schedule(self.victims, settings, np.random.default_rng(settings.seed))
         self.tap = LogTap(log_stream)
-        from swarm.launcher import LineSink
+        from swarm.app.launcher import LineSink
 
         self.sink = LineSink(self.tap, max(len(n) for n in self.plans))
         self.children: dict[str, Any] = {}
@@ -376,12 +378,12 @@ class Soak:
     def _env(self, plan: ProcessPlan) -> dict[str, str]:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **plan.env}
         env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (str(benchmark.PACKAGE_ROOT), env.get("PYTHONPATH")) if p
+            p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p
         )
         return env
 
     def _start(self, name: str) -> Any:
-        from swarm.launcher import Child
+        from swarm.app.launcher import Child
 
         child = Child(self.plans[name], self.sink, self._env(self.plans[name]))
         self.children[name] = child
@@ -397,7 +399,7 @@ class Soak:
 
     def _wait_presence(self, session: Any, names: Sequence[str]) -> None:
         """Wait for the services' presence tokens: their subscriptions are in place."""
-        from swarm.presence import PresenceWatcher, Process
+        from swarm.wire.presence import PresenceWatcher, Process
 
         want = {Process(*self.plans[n].presence) for n in names if self.plans[n].presence}
         with PresenceWatcher(session) as watcher:
@@ -406,8 +408,8 @@ class Soak:
 
     def run(self, stop: Any) -> dict[str, Any]:
         """Run until the world is done (``stop``: anything with is_set() and wait())."""
-        from swarm.launcher import monitor_config
-        from swarm.node import open_session
+        from swarm.app.launcher import monitor_config
+        from swarm.wire.session import open_session
 
         began = time.monotonic()
         order = [n for n, p in self.plans.items() if p.role == "router"]
@@ -836,7 +838,7 @@ def settings_from_args(args: argparse.Namespace) -> SoakSettings:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.node import StopSignal
+    from swarm.wire.session import StopSignal
 
     try:
         settings = settings_from_args(args)

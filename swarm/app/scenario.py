@@ -73,8 +73,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from swarm import certs as certs_mod
-from swarm import keys
+from swarm.app import certs as certs_mod
+from swarm.wire import keys
 
 FLOW_NAMES = ("double_gyre", "bickley_jet", "tank")
 LAYOUTS = ("uniform", "grid", "paper")

@@ -205,7 +205,7 @@ class PedestrianSequence:
 # Parsing.
 
 
-REPOSITORY_ROOT = Path(__file__).resolve().parents[1]
+REPOSITORY_ROOT = Path(__file__).resolve().parents[2]
 
 
 def resolve_folder(folder: str | Path) -> Path:

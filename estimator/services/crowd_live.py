@@ -43,12 +43,11 @@ from typing import Any
 
 import numpy as np
 
-from swarm import keys, schemas
-
-from .assembly import Rejected, decode_observations
-from .crowd import CrowdEstimate, CrowdMonitor
-from .crowd_cli import _set_dict, add_protocol_arguments, settings_from_args
-from .fusion import RejectCounter, StatusLogger, _drain
+from estimator.assembly import Rejected, decode_observations
+from estimator.crowd import CrowdEstimate, CrowdMonitor
+from estimator.crowd_cli import _set_dict, add_protocol_arguments, settings_from_args
+from estimator.fusion import RejectCounter, StatusLogger, _drain
+from swarm.wire import keys, schemas
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +133,7 @@ class CrowdService:
         self._token: Any = None
 
     def start(self) -> None:
-        from swarm.presence import PresenceWatcher, declare_presence
+        from swarm.wire.presence import PresenceWatcher, declare_presence
 
         session = self.session
         self._publisher = session.declare_publisher(
@@ -290,7 +289,7 @@ class CrowdService:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.config import add_zenoh_arguments
+    from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", default="crowd", help="service id (default: crowd)")
     parser.add_argument("--dt", type=float, default=0.4, help="annotation step, s (0.4)")
@@ -324,8 +323,8 @@ def write_result(path: Path, service: CrowdService) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.config import ConfigError, zenoh_config
-    from swarm.node import SessionError, StopSignal, open_session, run_until_signal
+    from swarm.wire.config import ConfigError, zenoh_config
+    from swarm.wire.session import SessionError, StopSignal, open_session, run_until_signal
 
     try:
         keys.validate_id(args.id, "--id")

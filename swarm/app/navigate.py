@@ -41,7 +41,7 @@ from planner import baselines, strategy
 from robots import boat, flows
 from robots.boat import BoatState
 from robots.mavlink_vehicle import NAV_LOITER_TIME, MissionRunner, Phase, VehicleConfig
-from swarm.mavlink import MissionItem
+from swarm.wire.mavlink import MissionItem
 
 log = logging.getLogger(__name__)
 

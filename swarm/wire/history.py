@@ -30,7 +30,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
-from swarm.schemas import MAX_TIME
+from swarm.wire.schemas import MAX_TIME
 
 __all__ = [
     "AFTER_PARAMETER",

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from swarm import keys, schemas
+from swarm.wire import keys, schemas
 
 if TYPE_CHECKING:
     import zenoh

@@ -135,7 +135,7 @@ def make_config(
     if tls is not None:
         settings.extend(tls.settings())
     if file is None:  # a config file's own transport settings are respected
-        from swarm.presence import LIVENESS_SETTINGS  # a hung peer noticed within ~1 s
+        from swarm.wire.presence import LIVENESS_SETTINGS  # a hung peer noticed within ~1 s
 
         for key, value in LIVENESS_SETTINGS.items():
             settings.append((key, json.dumps(value)))

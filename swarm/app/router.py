@@ -22,7 +22,7 @@ from typing import Any
 
 import zenoh
 
-from swarm.config import (
+from swarm.wire.config import (
     DEFAULT_ROUTER_ENDPOINT,
     ConfigError,
     add_zenoh_arguments,
@@ -30,7 +30,7 @@ from swarm.config import (
     make_config,
     zenoh_config,
 )
-from swarm.keys import KeyExprError, validate_id
+from swarm.wire.keys import KeyExprError, validate_id
 
 log = logging.getLogger(__name__)
 
@@ -62,8 +62,8 @@ def serve(
     run in a thread of a test). Raises SessionError if the router cannot start (e.g.
     its port is taken).
     """
-    from swarm.node import StopSignal, open_session, run_until_signal
-    from swarm.presence import PresenceWatcher, declare_presence
+    from swarm.wire.presence import PresenceWatcher, declare_presence
+    from swarm.wire.session import StopSignal, open_session, run_until_signal
 
     validate_id(router_id, "router id")
     with StopSignal(event=stop) as stopper, open_session(config) as session:
@@ -105,7 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.node import SessionError
+    from swarm.wire.session import SessionError
 
     try:
         if args.acl is not None:

@@ -15,7 +15,7 @@ handler (exit -15; seen in testing).
 
 A session logs when it loses its router and when it is connected to one again
 ("zenoh: lost router <zid>", "zenoh: connected to router <zid>"): a client reconnects
-to a restarted router by itself (swarm.presence explains how soon), and these lines say
+to a restarted router by itself (swarm.wire.presence explains how soon), and these lines say
 when.
 """
 
@@ -31,7 +31,7 @@ from types import FrameType
 
 import zenoh
 
-from swarm.config import describe_config
+from swarm.wire.config import describe_config
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ It also holds what the vehicle and the ground station share: ``MissionItem`` (on
 mission item in natural units, with its conversion to and from MISSION_ITEM_INT and the
 older MISSION_ITEM), the frame sets, and ``Codec`` (MAVLink frames to and from bytes,
 for transports such as zenoh that carry raw MAVLink frames). MAVLink 2 signing (keys,
-signing, checking) is in swarm.signing.
+signing, checking) is in swarm.wire.signing.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from swarm.signing import SigningKey
+    from swarm.wire.signing import SigningKey
 
 os.environ["MAVLINK20"] = "1"
 os.environ.setdefault("MAVLINK_DIALECT", "common")
@@ -270,8 +270,8 @@ class Codec:
     complete, valid frame of a known message starts after it, so a stray start byte in
     one zenoh sample cannot swallow the good frames of the next ones.
 
-    With a ``signing_key`` every encoded frame is signed (swarm.signing.sign_outgoing).
-    ``decode`` never judges signatures: check them with a ``swarm.signing.Verifier``
+    With a ``signing_key`` every encoded frame is signed (swarm.wire.signing.sign_outgoing).
+    ``decode`` never judges signatures: check them with a ``swarm.wire.signing.Verifier``
     (each decoded message keeps its raw frame, ``get_msgbuf()``).
     """
 
@@ -286,7 +286,7 @@ class Codec:
         self.mav = mavlink.MAVLink(self._sink, srcSystem=self.system, srcComponent=self.component)
         self.mav.robust_parsing = True
         if self.signing_key is not None:
-            from swarm.signing import sign_outgoing
+            from swarm.wire.signing import sign_outgoing
 
             sign_outgoing(self.mav, self.signing_key)
 
@@ -397,13 +397,13 @@ def connect(
     device, ...) speaking MAVLink 2 as ``system``/``component``.
 
     With a ``signing_key`` it signs all it sends; what it receives is passed up whatever
-    its signature (check it with a ``swarm.signing.Verifier``).
+    its signature (check it with a ``swarm.wire.signing.Verifier``).
     """
     connection = mavutil.mavlink_connection(
         url, source_system=system, source_component=component, autoreconnect=True, **kwargs
     )
     if signing_key is not None:
-        from swarm.signing import sign_outgoing
+        from swarm.wire.signing import sign_outgoing
 
         sign_outgoing(connection.mav, signing_key)
     return connection

@@ -3,7 +3,7 @@
 It runs a scenario (default ``deploy/bench_swarm.toml``: the double gyre with 20,000
 particles, 10 world snapshots per second, four aerial observers whose fields of view
 overlap but leave a strip unseen, two gliders, the fusion) with the launcher of
-``swarm up`` (:class:`swarm.launcher.Launcher`) on a free port, for ``--seconds`` of world
+``swarm up`` (:class:`swarm.app.launcher.Launcher`) on a free port, for ``--seconds`` of world
 time (world steps = seconds * rate), and measures, from the bench process itself:
 
 - **Latency**: for every CoherentSets the launcher's monitor receives, its receive time
@@ -83,13 +83,13 @@ from typing import IO, Any
 
 import numpy as np
 
-from swarm import scenario as scenario_mod
-from swarm.scenario import Scenario
+from swarm.app import DEPLOY, REPO_ROOT
+from swarm.app import scenario as scenario_mod
+from swarm.app.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENARIO = PACKAGE_ROOT / "deploy" / "bench_swarm.toml"
+DEFAULT_SCENARIO = DEPLOY / "bench_swarm.toml"
 MIB = 2**20
 
 # name -> (bound, comparison)
@@ -715,7 +715,7 @@ def run_benchmark(
     stop: threading.Event | None = None,
 ) -> tuple[dict[str, Any], int]:
     """Run the swarm and measure it; (results, launcher exit code)."""
-    from swarm.launcher import Launcher
+    from swarm.app.launcher import Launcher
 
     began = time.monotonic()
     scenario = bench_scenario(base, settings, endpoint or free_endpoint())
@@ -892,7 +892,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=DEFAULT_SCENARIO,
         metavar="FILE.toml",
-        help=f"the scenario to run (default: {DEFAULT_SCENARIO.relative_to(PACKAGE_ROOT)})",
+        help=f"the scenario to run (default: {DEFAULT_SCENARIO.relative_to(REPO_ROOT)})",
     )
     parser.add_argument(
         "--router", metavar="ENDPOINT", help="router endpoint (default: a free port)"

@@ -54,7 +54,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from swarm.mavlink import Message, mavlink, message_name
+from swarm.wire.mavlink import Message, mavlink, message_name
 
 log = logging.getLogger(__name__)
 

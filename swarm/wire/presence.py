@@ -19,7 +19,7 @@ transport:
 
 LIVENESS_SETTINGS (a lease of LEASE_MS = 1,000 ms; retries every 250 ms, at most every
 1,000 ms) is what every process needs for a lost robot to be noticed within 2 s. These
-are zenoh configuration keys: pass them as swarm.config.make_config's ``extra`` (or
+are zenoh configuration keys: pass them as swarm.wire.config.make_config's ``extra`` (or
 ``--cfg KEY:VALUE`` on any process's command line). Measured with them on this 2-core
 machine (``pytest -s tests/integration/test_presence_loss.py
 tests/integration/test_router_restart.py``, 7 runs): a SIGKILLed observer left 5-10 ms
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from swarm import keys
+from swarm.wire import keys
 
 log = logging.getLogger(__name__)
 

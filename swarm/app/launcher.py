@@ -56,17 +56,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from swarm import scenario as scenario_mod
-from swarm.evaluation import mission_summary, reference_sets
-from swarm.node import StopSignal
-from swarm.scenario import ProcessPlan, Scenario, ScenarioError
+from swarm.app import REPO_ROOT
+from swarm.app import scenario as scenario_mod
+from swarm.app.evaluation import mission_summary, reference_sets
+from swarm.app.scenario import ProcessPlan, Scenario, ScenarioError
+from swarm.wire.session import StopSignal
 
 log = logging.getLogger(__name__)
 
 POLL = 0.05  # seconds between checks of the run's state
 KILL_WAIT = 5.0  # seconds to wait after SIGKILL (and after SIGTERM, at most)
 PRESENCE_TIMEOUT = 5.0  # waiting for the services' tokens after their ready lines
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------------------
@@ -323,7 +323,7 @@ class Launcher:
     def _env(self, plan: ProcessPlan) -> dict[str, str]:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **plan.env}
         env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (str(PACKAGE_ROOT), env.get("PYTHONPATH")) if p
+            p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p
         )
         return env
 
@@ -376,8 +376,8 @@ class Launcher:
         s = self.scenario
         if s.world is None and s.estimator is None and s.fusion is None and not s.wait_for:
             return
-        from swarm.evaluation import Monitor
-        from swarm.node import SessionError, open_session
+        from swarm.app.evaluation import Monitor
+        from swarm.wire.session import SessionError, open_session
 
         try:
             conf = monitor_config(s)
@@ -399,7 +399,7 @@ class Launcher:
         expected = {c.plan.presence for c in children if c.plan.presence and c.poll() is None}
         if self.monitor is None or not (expected or self.scenario.wait_for):
             return
-        from swarm.presence import PresenceWatcher, Process
+        from swarm.wire.presence import PresenceWatcher, Process
 
         local = {Process(role, pid) for role, pid in expected}
         remote = {Process(role, pid) for role, pid in self.scenario.wait_for}
@@ -633,7 +633,7 @@ class Launcher:
             log.exception("drawing the missions figure failed")
 
     def _fusion_summary(self, sets_figure: Path | None) -> dict[str, Any] | None:
-        from swarm.evaluation import Recorder, fusion_summary
+        from swarm.app.evaluation import Recorder, fusion_summary
 
         stats = None
         try:
@@ -659,7 +659,7 @@ class Launcher:
 
 def monitor_config(scenario: Scenario):
     """The monitor's zenoh.Config: a client of the scenario's router with its zenoh_args."""
-    from swarm.config import add_zenoh_arguments, zenoh_config
+    from swarm.wire.config import add_zenoh_arguments, zenoh_config
 
     parser = _RaisingParser(prog="monitor", add_help=False)
     add_zenoh_arguments(parser)
@@ -745,7 +745,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
     if scenario.security is not None:
         # A secure scenario's certificates: the CA and any missing one are made here
         # (existing valid ones are kept), so `swarm up deploy/secure.toml` just works.
-        from swarm import certs
+        from swarm.app import certs
 
         try:
             report = certs.ensure_for_scenario(scenario)
