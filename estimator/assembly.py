@@ -51,9 +51,10 @@ row for a particle nobody saw. :class:`SnapshotAssembler` turns one into the oth
   ``assembled`` + ``too_few_observed`` + ``reference_incomplete`` + the one candidate held
   as the best so far, if any.
 
-:func:`decode_observations` and :func:`decode_glider_fix` are the checks the service runs on
-each sample before anything is queued: they raise :class:`Rejected` with a short reason
-(one of REJECT_REASONS) for anything that does not fit, never anything else.
+:func:`decode_source` (:func:`decode_observations`, :func:`decode_glider_fix` for the two
+built-in sensor roles) is the check the service runs on each sample before anything is
+queued: it raises :class:`Rejected` with a short reason (one of REJECT_REASONS) for anything
+that does not fit, never anything else.
 """
 
 from __future__ import annotations
@@ -66,8 +67,9 @@ from types import MappingProxyType
 
 import numpy as np
 
-from swarm.wire import keys, schemas
-from swarm.wire.schemas import GliderFix, ObservationBatch, SchemaError
+from swarm.wire import keys, roles, schemas
+from swarm.wire.roles import Source
+from swarm.wire.schemas import TIME_QUANTUM, GliderFix, ObservationBatch, SchemaError
 
 __all__ = [
     "GLIDER_ID_BASE",
@@ -79,6 +81,8 @@ __all__ = [
     "SnapshotAssembler",
     "decode_glider_fix",
     "decode_observations",
+    "decode_source",
+    "fix_particle_id",
     "glider_particle_id",
     "rejection_reason",
     "source_name",
@@ -86,9 +90,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-TIME_QUANTUM = 1e-6
-"""Two world times are one time when they round to the same multiple of this."""
 
 GLIDER_ID_BASE = 2**40
 """Glider particle ids are in [GLIDER_ID_BASE, 2**63): far above any world particle id
@@ -144,8 +145,17 @@ def glider_particle_id(glider_id: str) -> int:
     return GLIDER_ID_BASE + int.from_bytes(digest, "big") % _GLIDER_ID_SPAN
 
 
+def fix_particle_id(source: str) -> int:
+    """The particle id of the sensor ``source`` ("<role>/<id>") that reports fixes: a
+    glider's is ``glider_particle_id(id)``; another role's hashes its whole name the same
+    way (a glider id holds no "/", so the two never meet)."""
+    role, _, sensor = source.partition("/")
+    return glider_particle_id(sensor if role == "glider" else source)
+
+
 def source_name(message: ObservationBatch | GliderFix) -> str:
-    """``"observer/<id>"`` or ``"glider/<id>"``: how CoherentSets.source_stamps names it."""
+    """``"observer/<id>"`` or ``"glider/<id>"``: how CoherentSets.source_stamps names the
+    sender of a message of the built-in sensor roles."""
     if isinstance(message, ObservationBatch):
         return f"observer/{message.observer}"
     if isinstance(message, GliderFix):
@@ -189,40 +199,43 @@ def _decode(cls: type[schemas.Message], payload: object) -> schemas.Message:
         raise Rejected(rejection_reason(exc), str(exc)) from None
 
 
-def decode_observations(key: object, payload: object) -> ObservationBatch:
-    """The ObservationBatch of a sample on ``fleet/observer/<id>/observations``.
+def decode_source(source: Source, key: object, payload: object) -> ObservationBatch | GliderFix:
+    """The message of a sample on a sensor role's channel (swarm.wire.roles.Source).
 
-    Raises Rejected when the key is malformed, the payload does not decode, its observer is
-    not the key's, or it holds particle ids in the glider range.
+    Raises Rejected when the key is malformed, the payload does not decode as the role's
+    message, its sender is not the key's, or it holds particle ids in the glider range.
     """
     try:
-        observer = keys.observer_from_key(key)
+        sender = source.channel.parse(key)["id"]
     except keys.KeyExprError as exc:
         raise Rejected("bad_key", str(exc)) from None
-    batch = _decode(ObservationBatch, payload)
+    message = _decode(source.message, payload)
+    assert isinstance(message, source.message)
+    claimed = getattr(message, source.sender)
+    if claimed != sender:
+        raise Rejected(
+            "key_mismatch", f"{source.sender} {claimed!r} published on the key of {sender!r}"
+        )
+    if isinstance(message, ObservationBatch) and message.ids.size:
+        if message.ids.max() >= GLIDER_ID_BASE:
+            raise Rejected(
+                "id_in_glider_range",
+                f"particle id {int(message.ids.max())} >= {GLIDER_ID_BASE} (kept for gliders)",
+            )
+    return message
+
+
+def decode_observations(key: object, payload: object) -> ObservationBatch:
+    """The ObservationBatch of a sample on ``fleet/observer/<id>/observations``."""
+    batch = decode_source(roles.OBSERVATIONS, key, payload)
     assert isinstance(batch, ObservationBatch)
-    if batch.observer != observer:
-        raise Rejected(
-            "key_mismatch", f"observer {batch.observer!r} published on the key of {observer!r}"
-        )
-    if batch.ids.size and batch.ids.max() >= GLIDER_ID_BASE:
-        raise Rejected(
-            "id_in_glider_range",
-            f"particle id {int(batch.ids.max())} >= {GLIDER_ID_BASE} (kept for gliders)",
-        )
     return batch
 
 
 def decode_glider_fix(key: object, payload: object) -> GliderFix:
     """The GliderFix of a sample on ``fleet/glider/<id>/fix``; Rejected if it does not fit."""
-    try:
-        glider = keys.glider_from_key(key)
-    except keys.KeyExprError as exc:
-        raise Rejected("bad_key", str(exc)) from None
-    fix = _decode(GliderFix, payload)
+    fix = decode_source(roles.GLIDER_FIXES, key, payload)
     assert isinstance(fix, GliderFix)
-    if fix.glider != glider:
-        raise Rejected("key_mismatch", f"glider {fix.glider!r} published on the key of {glider!r}")
     return fix
 
 
@@ -349,10 +362,13 @@ class SnapshotAssembler:
 
     # ------------------------------------------------------------------ input
 
-    def add(self, message: ObservationBatch | GliderFix) -> list[Snapshot]:
-        """Take one message; returns the snapshots it releases. Raises Rejected (late,
-        duplicate, too_many_sources) without changing anything else."""
-        source = source_name(message)
+    def add(
+        self, message: ObservationBatch | GliderFix, source: str | None = None
+    ) -> list[Snapshot]:
+        """Take one message from ``source`` ("<role>/<id>"; default: ``source_name(message)``);
+        returns the snapshots it releases. Raises Rejected (late, duplicate,
+        too_many_sources) without changing anything else."""
+        source = source_name(message) if source is None else source
         key = time_key(message.t)
         if self._last_released is not None and key <= self._last_released:
             self.counts["late"] += 1
@@ -382,6 +398,18 @@ class SnapshotAssembler:
     def flush(self) -> list[Snapshot]:
         """Release every open time, oldest first."""
         return [s for key in sorted(self._open) for s in self._release(key, "flush")]
+
+    def resume(self, tracked_ids: np.ndarray, last_released_t: float, next_index: int) -> None:
+        """Go on where another assembler stopped (a checkpoint): tracking ``tracked_ids``
+        (sorted), every time up to ``last_released_t`` released, the next snapshot numbered
+        ``next_index``. Only a fresh assembler can resume."""
+        if self._tracked is not None or self._open:
+            raise ValueError("resume needs a fresh assembler")
+        ids = np.array(tracked_ids, dtype=np.int64)
+        ids.flags.writeable = False
+        self._tracked = ids
+        self._last_released = time_key(last_released_t)
+        self._index = int(next_index)
 
     def reset_tracking(self) -> None:
         """Forget the tracked particles: the next snapshot released becomes a new reference
@@ -417,7 +445,7 @@ class SnapshotAssembler:
         self.counts["released"] += 1
         # Merged in source order: a mean of three or more positions must not depend on
         # the order messages arrived in (a replayed history must give the same bits).
-        ids, positions = self._merge(m for _, m in sorted(slot.messages.items()))
+        ids, positions = self._merge(sorted(slot.messages.items()))
         stamps = MappingProxyType(
             {source: message.stamp for source, message in sorted(slot.messages.items())}
         )
@@ -531,14 +559,14 @@ class SnapshotAssembler:
         return snapshot
 
     def _merge(
-        self, messages: Iterable[ObservationBatch | GliderFix]
+        self, messages: Iterable[tuple[str, ObservationBatch | GliderFix]]
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Unique ids (sorted) and the mean position of each over the messages."""
+        """Unique ids (sorted) and the mean position of each over (source, message) pairs."""
         id_parts: list[np.ndarray] = []
         position_parts: list[np.ndarray] = []
-        for message in messages:
+        for source, message in messages:
             if isinstance(message, GliderFix):
-                id_parts.append(np.array([glider_particle_id(message.glider)], dtype=np.int64))
+                id_parts.append(np.array([fix_particle_id(source)], dtype=np.int64))
                 position_parts.append(np.array([message.position], dtype=float))
             else:
                 id_parts.append(message.ids)

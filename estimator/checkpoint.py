@@ -37,12 +37,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import math
 import os
 import struct
 import time
-import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,20 +48,15 @@ from typing import Any
 
 import msgpack
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from estimator.assembly import SnapshotAssembler
+from estimator.online import STATE_VERSION, OnlineCoherentSets, plain_params
 from swarm.wire.schemas import CoherentSets, SchemaError
-
-from .accumulator import RunningMean
-from .assembly import SnapshotAssembler, time_key
-from .online import OnlineCoherentSets
-from .solvers import ExactSolver, NystromSolver
 
 __all__ = [
     "FORMAT_VERSION",
     "MAGIC",
     "CheckpointError",
-    "EstimatorState",
     "FusionCheckpoint",
     "check_compatible",
     "decode",
@@ -73,8 +66,6 @@ __all__ = [
     "save",
 ]
 
-log = logging.getLogger(__name__)
-
 MAGIC = b"FLOWSWCK"
 FORMAT_VERSION = 1
 _HEADER = struct.Struct(">8sIQ32s")
@@ -82,17 +73,18 @@ HEADER_SIZE = _HEADER.size  # 52
 MAX_STATE_BYTES = 4 * 1024**3
 KIND = "flowswarm fusion checkpoint"
 _DTYPES = ("<f8", "<i8")
-_VECTORS = ("eigenvalues_", "_value_scale", "labels_")
 # Parameters that change no result: a checkpoint made with another value still fits.
 _IGNORED_PARAMS = ("blas_threads",)
-_FITTED = (
-    "eigenvalues_",
-    "eigenfunctions_",
-    "_coefficients",
-    "_value_scale",
-    "cluster_centers_",
-    "labels_",
-)
+# The estimator state's fitted arrays (OnlineCoherentSets.get_state) -> their names in the
+# file (the estimator's attribute names of format version 1) and dimensions.
+_FITTED_FIELDS = {
+    "eigenvalues": ("eigenvalues_", 1),
+    "eigenfunctions": ("eigenfunctions_", 2),
+    "coefficients": ("_coefficients", 2),
+    "value_scale": ("_value_scale", 1),
+    "cluster_centers": ("cluster_centers_", 2),
+    "labels": ("labels_", 1),
+}
 
 
 class CheckpointError(ValueError):
@@ -102,229 +94,6 @@ class CheckpointError(ValueError):
         super().__init__(f"checkpoint {path}: {problem}")
         self.path = str(path)
         self.problem = problem
-
-
-# --------------------------------------------------------------------------------------
-# The estimator's state.
-
-
-@dataclass(frozen=True, eq=False)
-class EstimatorState:
-    """Everything an OnlineCoherentSets has learned, captured at one moment.
-
-    ``capture`` copies references to the estimator's arrays (an update replaces them, it
-    never writes into them) and the random generator's state, so it is cheap and stays
-    consistent while the estimator goes on. ``build`` makes a new estimator from it.
-    """
-
-    params: Mapping[str, Any]
-    reference: np.ndarray
-    n_eigenvectors: int
-    landmark_order: np.ndarray | None  # nystrom only
-    solver_digest: str
-    total: np.ndarray | None
-    weight: float
-    count: int
-    n_snapshots: int
-    rng_state: Mapping[str, Any]
-    n_observed: int | None
-    fitted: Mapping[str, np.ndarray] | None  # _FITTED, once a later snapshot was absorbed
-
-    @classmethod
-    def capture(cls, estimator: OnlineCoherentSets) -> EstimatorState:
-        if not hasattr(estimator, "solver_"):
-            raise ValueError("the estimator has no reference yet: nothing to checkpoint")
-        params = _plain_params(estimator.get_params())
-        solver = estimator.solver_
-        rng_state = estimator._rng.bit_generator.state
-        try:
-            json.dumps(rng_state)
-        except TypeError:
-            raise ValueError(
-                f"cannot checkpoint a {rng_state.get('bit_generator')} generator state"
-            ) from None
-        fitted = None
-        if hasattr(estimator, "labels_"):
-            fitted = {name: getattr(estimator, name) for name in _FITTED}
-        acc = estimator.accumulator_
-        return cls(
-            params=params,
-            reference=estimator.reference_,
-            n_eigenvectors=int(estimator.n_eigenvectors_),
-            landmark_order=getattr(solver, "landmark_order", None),
-            solver_digest=_solver_digest(solver),
-            total=acc.total,
-            weight=float(acc.weight),
-            count=int(acc.count),
-            n_snapshots=int(estimator.n_snapshots_),
-            rng_state=rng_state,
-            n_observed=getattr(estimator, "n_observed_", None),
-            fitted=fitted,
-        )
-
-    def build(self, where: object = "<state>") -> OnlineCoherentSets:
-        """A new estimator in this state; CheckpointError (naming ``where``) if it does not
-        fit together."""
-        params = _estimator_params(self.params)
-        for name, low in (("random_state", 0), ("blas_threads", 1)):
-            value = params.get(name)
-            if not (value is None or (type(value) is int and value >= low)):
-                raise CheckpointError(
-                    where, f"parameter {name}={value!r:.40} is not an integer >= {low} or None"
-                )
-        try:
-            est = OnlineCoherentSets(**params)
-        except TypeError as exc:
-            raise CheckpointError(where, f"estimator parameters do not fit: {exc}") from None
-        with threadpool_limits(est.blas_threads, user_api="blas"):
-            try:
-                est._start(self.reference)
-            except (TypeError, ValueError) as exc:  # a parameter of the wrong type, too
-                raise CheckpointError(where, f"the estimator refuses it: {exc}") from None
-            solver = est.solver_
-            if isinstance(solver, NystromSolver):
-                if self.landmark_order is None:
-                    raise CheckpointError(where, "a nystrom estimator without landmark order")
-                order = self.landmark_order
-                n = self.reference.shape[0]
-                if order.shape != (n,) or not np.array_equal(np.sort(order), np.arange(n)):
-                    raise CheckpointError(where, f"landmark order is not a permutation of {n}")
-                if not np.array_equal(solver.landmark_order, order):
-                    solver = NystromSolver(
-                        solver.kernel,
-                        est.reference_,
-                        eps=solver.eps,
-                        scale_eps=solver.scale_eps,
-                        centre=solver.centre,
-                        n_features=est.n_features,
-                        rng=_FixedOrder(order),
-                    )
-                    est.solver_ = solver
-        if _solver_digest(solver) != self.solver_digest:
-            log.warning(
-                "checkpoint %s: the rebuilt solver differs from the one checkpointed (another "
-                "BLAS library?); the sets may differ in the last digits from an uninterrupted run",
-                where,
-            )
-        if self.n_eigenvectors != est.n_eigenvectors_:
-            raise CheckpointError(
-                where, f"n_eigenvectors {self.n_eigenvectors} != {est.n_eigenvectors_}"
-            )
-        size = _term_size(solver, self.reference.shape[0])
-        if self.total is not None:
-            if self.total.shape != (size, size):
-                raise CheckpointError(
-                    where, f"running mean has shape {self.total.shape}, expected {(size, size)}"
-                )
-            if not (math.isfinite(self.weight) and self.weight > 0):
-                raise CheckpointError(where, f"running mean weight {self.weight} is not > 0")
-        est.accumulator_ = RunningMean(
-            None if self.total is None else self.total.copy(), self.weight, self.count
-        )
-        est.n_snapshots_ = self.n_snapshots
-        est._rng = _generator(self.rng_state, where)
-        if self.fitted is not None:
-            self._check_fitted(where, est)
-            for name, value in self.fitted.items():
-                setattr(est, name, value.copy())
-            est.n_observed_ = int(self.n_observed or 0)
-        elif self.n_snapshots:
-            raise CheckpointError(where, f"{self.n_snapshots} snapshots absorbed but no labels")
-        return est
-
-    def _check_fitted(self, where: object, est: OnlineCoherentSets) -> None:
-        fitted = self.fitted
-        assert fitted is not None
-        n = self.reference.shape[0]
-        k = fitted["eigenvalues_"].shape[0]
-        expected = {
-            "eigenvalues_": (k,),
-            "eigenfunctions_": (n, k),
-            "_value_scale": (k,),
-            "cluster_centers_": (est.n_sets, k),
-            "labels_": (n,),
-        }
-        for name, shape in expected.items():
-            if fitted[name].shape != shape:
-                raise CheckpointError(where, f"{name} has shape {fitted[name].shape}, not {shape}")
-        coefficients = fitted["_coefficients"]
-        if coefficients.ndim != 2 or coefficients.shape[1] != k:
-            raise CheckpointError(where, f"_coefficients has shape {coefficients.shape}")
-        labels = fitted["labels_"]
-        if labels.size and (labels.min() < 0 or labels.max() >= est.n_sets):
-            raise CheckpointError(where, f"labels outside [0, {est.n_sets})")
-
-
-class _FixedOrder:
-    """Stands in for the landmark generator when rebuilding a solver: the saved order."""
-
-    def __init__(self, order: np.ndarray):
-        self._order = order
-
-    def permutation(self, n: int) -> np.ndarray:
-        assert n == self._order.size
-        return self._order.copy()
-
-
-_DIGESTS: weakref.WeakKeyDictionary[object, str] = weakref.WeakKeyDictionary()
-
-
-def _solver_digest(solver: object) -> str:
-    """SHA-256 of the matrices a solver derives from the reference (computed once per solver:
-    they never change after the reference)."""
-    digest = _DIGESTS.get(solver)
-    if digest is None:
-        h = hashlib.sha256()
-        if isinstance(solver, NystromSolver):
-            parts = [solver.features_x, solver.gram_features_x, solver.feature_mean]
-        elif isinstance(solver, ExactSolver):
-            parts = [solver.gram_x]
-        else:
-            raise ValueError(f"cannot checkpoint a {type(solver).__name__}")
-        for part in parts:
-            h.update(np.ascontiguousarray(part, dtype="<f8").tobytes())
-        digest = h.hexdigest()
-        _DIGESTS[solver] = digest
-    return digest
-
-
-def _term_size(solver: object, n: int) -> int:
-    if isinstance(solver, NystromSolver):
-        return solver.features_x.shape[1]
-    return n
-
-
-def _generator(state: Mapping[str, Any], where: object) -> np.random.Generator:
-    name = state.get("bit_generator") if isinstance(state, Mapping) else None
-    if name not in ("PCG64", "PCG64DXSM", "Philox", "SFC64"):
-        raise CheckpointError(where, f"unsupported random generator {name!r}")
-    bit_generator = getattr(np.random, name)()
-    try:
-        bit_generator.state = dict(state)
-    except (TypeError, ValueError, KeyError, OverflowError) as exc:
-        raise CheckpointError(where, f"random generator state is refused: {exc}") from None
-    return np.random.Generator(bit_generator)
-
-
-def _plain_params(params: Mapping[str, Any]) -> dict[str, Any]:
-    """get_params() as plain values (tuples as lists); an int or None random_state only."""
-    out: dict[str, Any] = {}
-    for name, value in params.items():
-        if isinstance(value, tuple):
-            value = list(value)
-        elif isinstance(value, np.generic):
-            value = value.item()
-        if name == "random_state" and not (value is None or isinstance(value, int)):
-            raise ValueError("only an estimator seeded with an int (or None) can be checkpointed")
-        out[name] = value
-    return out
-
-
-def _estimator_params(params: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(params)
-    if isinstance(out.get("period"), list):
-        out["period"] = tuple(out["period"])
-    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -341,7 +110,7 @@ class FusionCheckpoint:
     (None right after the reference); ``written`` the wall-clock time of the capture.
     """
 
-    estimator: EstimatorState
+    estimator: Mapping[str, Any]  # OnlineCoherentSets.get_state()
     t: float
     tracked_ids: np.ndarray
     index: int
@@ -361,7 +130,7 @@ class FusionCheckpoint:
         latest: CoherentSets | None,
     ) -> FusionCheckpoint:
         return cls(
-            estimator=EstimatorState.capture(estimator),
+            estimator=estimator.get_state(),
             t=float(t),
             tracked_ids=tracked_ids,
             index=int(index),
@@ -371,31 +140,26 @@ class FusionCheckpoint:
         )
 
     def build_estimator(self, where: object = "<state>") -> OnlineCoherentSets:
-        return self.estimator.build(where)
+        """The estimator in this checkpoint; CheckpointError (naming ``where``) if its state
+        does not fit together."""
+        try:
+            return OnlineCoherentSets.from_state(self.estimator)
+        except ValueError as exc:
+            raise CheckpointError(where, str(exc)) from None
 
 
 def restore_assembler(assembler: SnapshotAssembler, checkpoint: FusionCheckpoint) -> None:
     """Put a fresh assembler where the checkpointed one was: tracking the same particles,
-    every time up to the checkpoint's released, the next snapshot numbered on.
-
-    (The assembler has no public way to be set; this writes its private state and a test
-    checks it against the assembler's own behaviour.)
-    """
-    if assembler.tracked_ids is not None or assembler.open_times:
-        raise ValueError("restore_assembler needs a fresh assembler")
-    ids = np.array(checkpoint.tracked_ids, dtype=np.int64)
-    ids.flags.writeable = False
-    assembler._tracked = ids
-    assembler._last_released = time_key(checkpoint.t)
-    assembler._index = checkpoint.index
+    every time up to the checkpoint's released, the next snapshot numbered on."""
+    assembler.resume(checkpoint.tracked_ids, checkpoint.t, checkpoint.index)
 
 
 def check_compatible(checkpoint: FusionCheckpoint, estimator: OnlineCoherentSets, where: object):
     """CheckpointError unless ``estimator`` has the checkpoint's parameters (those that
     change a result)."""
-    saved = {k: v for k, v in checkpoint.estimator.params.items() if k not in _IGNORED_PARAMS}
+    saved = {k: v for k, v in checkpoint.estimator["params"].items() if k not in _IGNORED_PARAMS}
     wanted = {
-        k: v for k, v in _plain_params(estimator.get_params()).items() if k not in _IGNORED_PARAMS
+        k: v for k, v in plain_params(estimator.get_params()).items() if k not in _IGNORED_PARAMS
     }
     differ = [
         f"{name}={saved.get(name)!r} (now {wanted.get(name)!r})"
@@ -425,7 +189,9 @@ def _pack(array: np.ndarray | None) -> dict[str, Any] | None:
 def encode(checkpoint: FusionCheckpoint) -> bytes:
     """The file's bytes: header, then the state."""
     e = checkpoint.estimator
-    fitted = None if e.fitted is None else {k: _pack(v) for k, v in e.fitted.items()}
+    fitted = None
+    if e["fitted"] is not None:
+        fitted = {file: _pack(e["fitted"][name]) for name, (file, _) in _FITTED_FIELDS.items()}
     state = {
         "kind": KIND,
         "written": checkpoint.written,
@@ -435,17 +201,17 @@ def encode(checkpoint: FusionCheckpoint) -> bytes:
         "tracked_ids": _pack(checkpoint.tracked_ids),
         "latest": None if checkpoint.latest is None else checkpoint.latest.to_bytes(),
         "estimator": {
-            "params": dict(e.params),
-            "reference": _pack(e.reference),
-            "n_eigenvectors": e.n_eigenvectors,
-            "landmark_order": _pack(e.landmark_order),
-            "solver_digest": e.solver_digest,
-            "total": _pack(e.total),
-            "weight": e.weight,
-            "count": e.count,
-            "n_snapshots": e.n_snapshots,
-            "rng_state": json.dumps(e.rng_state),  # 128-bit integers: JSON text
-            "n_observed": e.n_observed,
+            "params": dict(e["params"]),
+            "reference": _pack(e["reference"]),
+            "n_eigenvectors": e["n_eigenvectors"],
+            "landmark_order": _pack(e["landmark_order"]),
+            "solver_digest": e["solver_digest"],
+            "total": _pack(e["total"]),
+            "weight": e["weight"],
+            "count": e["count"],
+            "n_snapshots": e["n_snapshots"],
+            "rng_state": json.dumps(e["rng_state"]),  # 128-bit integers: JSON text
+            "n_observed": e["n_observed"],
             "fitted": fitted,
         },
     }
@@ -566,7 +332,9 @@ def _from_state(state: object, where: object) -> FusionCheckpoint:
     fitted_map = est.map("fitted", optional=True)
     fitted = None
     if fitted_map is not None:
-        fitted = {name: fitted_map.array(name, 1 if name in _VECTORS else 2) for name in _FITTED}
+        fitted = {
+            name: fitted_map.array(file, ndim) for name, (file, ndim) in _FITTED_FIELDS.items()
+        }
     try:
         rng_state = json.loads(est.str("rng_state"))
     except json.JSONDecodeError as exc:
@@ -575,20 +343,21 @@ def _from_state(state: object, where: object) -> FusionCheckpoint:
         raise est.fail("rng_state", "is not a map")
     reference = est.array("reference", 2)
     assert reference is not None
-    estimator = EstimatorState(
-        params=params,
-        reference=reference,
-        n_eigenvectors=est.int("n_eigenvectors"),
-        landmark_order=est.array("landmark_order", 1, optional=True),
-        solver_digest=est.str("solver_digest"),
-        total=est.array("total", 2, optional=True),
-        weight=est.float("weight"),
-        count=est.int("count"),
-        n_snapshots=est.int("n_snapshots"),
-        rng_state=rng_state,
-        n_observed=est.int("n_observed", optional=True),
-        fitted=fitted,
-    )
+    estimator = {
+        "version": STATE_VERSION,  # the state of this file format's version
+        "params": params,
+        "reference": reference,
+        "n_eigenvectors": est.int("n_eigenvectors"),
+        "landmark_order": est.array("landmark_order", 1, optional=True),
+        "solver_digest": est.str("solver_digest"),
+        "total": est.array("total", 2, optional=True),
+        "weight": est.float("weight"),
+        "count": est.int("count"),
+        "n_snapshots": est.int("n_snapshots"),
+        "rng_state": rng_state,
+        "n_observed": est.int("n_observed", optional=True),
+        "fitted": fitted,
+    }
     tracked = top.array("tracked_ids", 1)
     assert tracked is not None
     if tracked.size != reference.shape[0]:

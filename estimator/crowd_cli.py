@@ -188,7 +188,7 @@ def analyse(sequence, settings: CrowdSettings, *, online: bool = True) -> dict[s
         "pedestrians": fit.n_pedestrians,
         "steps": int(window.n_steps),
         "snapshots": fit.n_snapshots,
-        "sets": [_set_dict(r) for r in regions],
+        "sets": [r.to_dict() for r in regions],
         "groups_together": groups.fraction,
         "groups_together_chance": groups.chance_mean,
         "groups": groups.to_dict(),
@@ -211,12 +211,6 @@ def analyse(sequence, settings: CrowdSettings, *, online: bool = True) -> dict[s
         estimates = online_estimates(sequence, settings)
         out["online"] = _online_dict(estimates, sequence.groups, settings)
         out["_online"] = estimates
-    return out
-
-
-def _set_dict(region: Region) -> dict[str, Any]:
-    out = region.to_dict()
-    out["size"] = len(region.members)
     return out
 
 

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import logging
+import math
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import NotFittedError
@@ -14,6 +19,21 @@ from .kernels import make_kernel
 from .solvers import SOLVERS, ExactSolver, NystromSolver
 
 OPERATORS = ("online", "offline")
+
+STATE_VERSION = 1
+"""Version of ``get_state``'s map; ``from_state`` refuses any other."""
+BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64")
+"""Random generators whose state ``get_state`` can save (plain integers and strings)."""
+_FITTED = {  # state name -> attribute: what an update learns
+    "eigenvalues": "eigenvalues_",
+    "eigenfunctions": "eigenfunctions_",
+    "coefficients": "_coefficients",
+    "value_scale": "_value_scale",
+    "cluster_centers": "cluster_centers_",
+    "labels": "labels_",
+}
+
+log = logging.getLogger(__name__)
 
 
 class OnlineCoherentSets(BaseEstimator):
@@ -158,6 +178,124 @@ class OnlineCoherentSets(BaseEstimator):
             )
         return self.solver_.evaluate(points, self._coefficients) * self._value_scale
 
+    # ------------------------------------------------------------------ state
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything this estimator has learned, as a versioned map of plain values and
+        numpy arrays, from which ``from_state`` rebuilds an estimator that goes on exactly
+        as this one would (its k-means random generator included).
+
+        Cheap: the arrays are this estimator's own (an update replaces them, it never
+        writes into them), so the map stays consistent while the estimator goes on.
+        ValueError before the reference, or when ``random_state`` is neither an int nor
+        None (a Generator's identity cannot be saved).
+        """
+        if not hasattr(self, "solver_"):
+            raise ValueError("the estimator has no reference yet: nothing to save")
+        params = plain_params(self.get_params())
+        rng_state = self._rng.bit_generator.state
+        if rng_state.get("bit_generator") not in BIT_GENERATORS:
+            raise ValueError(f"cannot save a {rng_state.get('bit_generator')} generator state")
+        fitted = None
+        if hasattr(self, "labels_"):
+            fitted = {name: getattr(self, attr) for name, attr in _FITTED.items()}
+        acc = self.accumulator_
+        return {
+            "version": STATE_VERSION,
+            "params": params,
+            "reference": self.reference_,
+            "n_eigenvectors": int(self.n_eigenvectors_),
+            "landmark_order": getattr(self.solver_, "landmark_order", None),
+            "solver_digest": self.solver_.digest(),
+            "total": acc.total,
+            "weight": float(acc.weight),
+            "count": int(acc.count),
+            "n_snapshots": int(self.n_snapshots_),
+            "rng_state": rng_state,
+            "n_observed": getattr(self, "n_observed_", None),
+            "fitted": fitted,
+        }
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> OnlineCoherentSets:
+        """The estimator ``get_state`` saved; ValueError naming what does not fit.
+
+        The matrices the solver derives from the reference are computed again (they are
+        most of the memory); if they differ from the saved ones' digest (another BLAS
+        library rounding differently) a warning is logged: the sets may then differ from
+        an uninterrupted run's in the last digits.
+        """
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(
+                f"state version {state.get('version')!r}, this estimator reads {STATE_VERSION}"
+            )
+        params = dict(state["params"])
+        if isinstance(params.get("period"), list):
+            params["period"] = tuple(params["period"])
+        for name, low in (("random_state", 0), ("blas_threads", 1)):
+            value = params.get(name)
+            if not (value is None or (type(value) is int and value >= low)):
+                raise ValueError(
+                    f"parameter {name}={value!r:.40} is not an integer >= {low} or None"
+                )
+        try:
+            est = cls(**params)
+        except TypeError as exc:
+            raise ValueError(f"estimator parameters do not fit: {exc}") from None
+        with threadpool_limits(est.blas_threads, user_api="blas"):
+            try:
+                est._start(state["reference"], landmark_order=state["landmark_order"])
+            except (TypeError, ValueError) as exc:  # a parameter of the wrong type, too
+                raise ValueError(f"the estimator refuses it: {exc}") from None
+        if est.solver_.digest() != state["solver_digest"]:
+            log.warning(
+                "the rebuilt solver differs from the one saved (another BLAS library?); the "
+                "sets may differ in the last digits from an uninterrupted run"
+            )
+        if state["n_eigenvectors"] != est.n_eigenvectors_:
+            raise ValueError(f"n_eigenvectors {state['n_eigenvectors']} != {est.n_eigenvectors_}")
+        total, weight = state["total"], state["weight"]
+        size = est.solver_.term_size
+        if total is not None:
+            if total.shape != (size, size):
+                raise ValueError(f"running mean has shape {total.shape}, expected {(size, size)}")
+            if not (math.isfinite(weight) and weight > 0):
+                raise ValueError(f"running mean weight {weight} is not > 0")
+        est.accumulator_ = RunningMean(
+            None if total is None else total.copy(), weight, state["count"]
+        )
+        est.n_snapshots_ = state["n_snapshots"]
+        est._rng = _generator(state["rng_state"])
+        fitted = state["fitted"]
+        if fitted is not None:
+            est._check_fitted_state(fitted)
+            for name, attr in _FITTED.items():
+                setattr(est, attr, fitted[name].copy())
+            est.n_observed_ = int(state["n_observed"] or 0)
+        elif state["n_snapshots"]:
+            raise ValueError(f"{state['n_snapshots']} snapshots absorbed but no labels")
+        return est
+
+    def _check_fitted_state(self, fitted: Mapping[str, np.ndarray]) -> None:
+        n = self.reference_.shape[0]
+        k = fitted["eigenvalues"].shape[0]
+        expected = {
+            "eigenvalues": (k,),
+            "eigenfunctions": (n, k),
+            "value_scale": (k,),
+            "cluster_centers": (self.n_sets, k),
+            "labels": (n,),
+        }
+        for name, shape in expected.items():
+            if fitted[name].shape != shape:
+                raise ValueError(f"{_FITTED[name]} has shape {fitted[name].shape}, not {shape}")
+        coefficients = fitted["coefficients"]
+        if coefficients.ndim != 2 or coefficients.shape[1] != k:
+            raise ValueError(f"_coefficients has shape {coefficients.shape}")
+        labels = fitted["labels"]
+        if labels.size and (labels.min() < 0 or labels.max() >= self.n_sets):
+            raise ValueError(f"labels outside [0, {self.n_sets})")
+
     # ------------------------------------------------------------------ internals
 
     def _fresh_copy(self) -> OnlineCoherentSets:
@@ -209,7 +347,7 @@ class OnlineCoherentSets(BaseEstimator):
             raise ValueError(f"{what} must be 2-D (n_particles, n_dims), got shape {points.shape}")
         return points
 
-    def _start(self, snapshot) -> None:
+    def _start(self, snapshot, landmark_order: np.ndarray | None = None) -> None:
         reference = self._as_points(snapshot, "reference snapshot")
         n, d = reference.shape
         kernel, n_eig = self._check_params(n, d)
@@ -229,7 +367,12 @@ class OnlineCoherentSets(BaseEstimator):
             solver = ExactSolver(kernel, reference, **common)
         else:
             solver = NystromSolver(
-                kernel, reference, n_features=self.n_features, rng=rng_landmarks, **common
+                kernel,
+                reference,
+                n_features=self.n_features,
+                rng=rng_landmarks,
+                landmark_order=landmark_order,
+                **common,
             )
         self.reference_ = reference
         self.n_eigenvectors_ = n_eig
@@ -290,3 +433,29 @@ def _value_scale(values: np.ndarray) -> np.ndarray:
     sign = np.sign(values[np.abs(values).argmax(axis=0), np.arange(values.shape[1])])
     sign[sign == 0] = 1.0
     return sign / rms
+
+
+def plain_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    """get_params() as plain values (tuples as lists); an int or None random_state only."""
+    out: dict[str, Any] = {}
+    for name, value in params.items():
+        if isinstance(value, tuple):
+            value = list(value)
+        elif isinstance(value, np.generic):
+            value = value.item()
+        if name == "random_state" and not (value is None or isinstance(value, int)):
+            raise ValueError("only an estimator seeded with an int (or None) can be saved")
+        out[name] = value
+    return out
+
+
+def _generator(state: Mapping[str, Any]) -> np.random.Generator:
+    name = state.get("bit_generator") if isinstance(state, Mapping) else None
+    if name not in BIT_GENERATORS:
+        raise ValueError(f"unsupported random generator {name!r}")
+    bit_generator = getattr(np.random, name)()
+    try:
+        bit_generator.state = dict(state)
+    except (TypeError, ValueError, KeyError, OverflowError) as exc:
+        raise ValueError(f"random generator state is refused: {exc}") from None
+    return np.random.Generator(bit_generator)

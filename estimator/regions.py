@@ -76,6 +76,7 @@ class Region:
         out = dataclasses.asdict(self)
         out["members"] = list(self.members)
         out["polygon"] = [list(p) for p in self.polygon]
+        out["size"] = len(self.members)
         return out
 
 

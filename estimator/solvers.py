@@ -28,6 +28,7 @@ snapshot. With every particle a landmark it reproduces the exact solver.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +55,14 @@ def _regulariser(eps: float, n_used: int, scale_eps: bool) -> float:
     return eps * n_used if scale_eps else eps
 
 
+def _digest(*parts: np.ndarray) -> str:
+    """SHA-256 of matrices as little-endian float64: whether two solvers derived the same."""
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(np.ascontiguousarray(part, dtype="<f8").tobytes())
+    return h.hexdigest()
+
+
 def _top_k(eigenvalues: np.ndarray, vectors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(-eigenvalues.real, kind="stable")[:k]
     return eigenvalues[order].real, vectors[:, order].real
@@ -72,6 +81,18 @@ class ExactSolver:
         self._raw_gram_x = kernel.gram(reference, reference)
         self.gram_x = _centred(self._raw_gram_x) if centre else self._raw_gram_x
         self._reg_x = _regulariser(eps, n, scale_eps)
+        self._digest: str | None = None
+
+    @property
+    def term_size(self) -> int:
+        """The side of the square matrices the running mean holds."""
+        return int(self.reference.shape[0])
+
+    def digest(self) -> str:
+        """SHA-256 of what this solver derived from the reference (computed once)."""
+        if self._digest is None:
+            self._digest = _digest(self.gram_x)
+        return self._digest
 
     def snapshot_term(self, snapshot: np.ndarray, observed: np.ndarray) -> np.ndarray:
         """B_i = (G_OO + |O| eps I)^-1 G_OO placed on the observed rows and columns."""
@@ -154,6 +175,7 @@ class NystromSolver:
         centre: bool,
         n_features: int,
         rng: np.random.Generator,
+        landmark_order: np.ndarray | None = None,
     ):
         self.kernel = kernel
         self.eps = eps
@@ -161,7 +183,13 @@ class NystromSolver:
         self.centre = centre
         n = reference.shape[0]
         self.n_features = min(int(n_features), n)
-        self.landmark_order = rng.permutation(n)
+        if landmark_order is None:
+            self.landmark_order = rng.permutation(n)
+        else:  # a rebuilt solver (a saved state): the order it was drawn with
+            order = np.asarray(landmark_order)
+            if order.shape != (n,) or not np.array_equal(np.sort(order), np.arange(n)):
+                raise ValueError(f"landmark order is not a permutation of {n}")
+            self.landmark_order = order.astype(np.int64)
         self.feature_map = NystromMap.build(
             kernel, reference[self.landmark_order[: self.n_features]]
         )
@@ -170,6 +198,18 @@ class NystromSolver:
         self.features_x = features - self.feature_mean
         reg = _regulariser(eps, n, scale_eps)
         self.gram_features_x = self.features_x.T @ self.features_x + reg * np.eye(features.shape[1])
+        self._digest: str | None = None
+
+    @property
+    def term_size(self) -> int:
+        """The side of the square matrices the running mean holds (the feature rank)."""
+        return int(self.features_x.shape[1])
+
+    def digest(self) -> str:
+        """SHA-256 of what this solver derived from the reference (computed once)."""
+        if self._digest is None:
+            self._digest = _digest(self.features_x, self.gram_features_x, self.feature_mean)
+        return self._digest
 
     def _snapshot_features(self, snapshot: np.ndarray, observed: np.ndarray) -> np.ndarray:
         order = self.landmark_order[observed[self.landmark_order]]

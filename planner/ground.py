@@ -46,7 +46,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from swarm.wire.mavlink import Codec, Message, MissionItem, connect, enum_name, mavlink, renumber
+from swarm.wire.links import Codec, connect
+from swarm.wire.mavlink import Message, MissionItem, enum_name, mavlink, renumber
 from swarm.wire.signing import SigningKey, Verifier
 
 if TYPE_CHECKING:

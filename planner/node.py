@@ -57,10 +57,8 @@ from planner.ground import (
 from planner.supervisor import MissionSupervisor, Telemetry, TelemetryReader
 from planner.tracks import TrackBook
 from robots import flows
-from robots.boat_node import default_system_id
-from swarm.app.evaluation import mission_summary
 from swarm.wire import keys, schemas
-from swarm.wire.mavlink import MissionItem
+from swarm.wire.mavlink import MissionItem, default_system_id
 from swarm.wire.signing import SigningKey, SigningKeyError, load_key_directory
 
 if TYPE_CHECKING:
@@ -577,7 +575,7 @@ def write_report(
     document = {
         "goal": list(goal),
         "sets_samples": book.samples,
-        "boats": {status.boat: mission_summary(status) for status in statuses},
+        "boats": {status.boat: status.summary() for status in statuses},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")

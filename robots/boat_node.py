@@ -40,11 +40,11 @@ from typing import TYPE_CHECKING
 
 from robots import boat
 from robots.boat import BoatLimits, BoatState
-from robots.flows import Flow
+from robots.flows import FLOW_NAMES, Flow, make_flow
 from robots.mavlink_vehicle import GeoOrigin, MavlinkVehicle, Outbound, VehicleConfig
-from robots.world import FLOW_NAMES, make_flow
 from swarm.wire import keys
-from swarm.wire.mavlink import Codec, Message, connect, mavlink
+from swarm.wire.links import Codec, connect
+from swarm.wire.mavlink import Message, default_system_id, mavlink
 from swarm.wire.signing import load_key
 
 if TYPE_CHECKING:
@@ -90,15 +90,6 @@ def accounting_messages(vehicle: MavlinkVehicle, now: float, state: BoatState) -
         mavlink.MAVLink_named_value_float_message(ms, name.encode(), value)
         for name, value in zip(ACCOUNTING_NAMES, values, strict=True)
     ]
-
-
-def default_system_id(boat_id: str) -> int:
-    """The MAVLink system id of a boat: its id if that is a number in 1..254, else 1."""
-    try:
-        number = int(boat_id)
-    except ValueError:
-        return 1
-    return number if 1 <= number <= 254 else 1
 
 
 # --------------------------------------------------------------------------------------

@@ -23,16 +23,22 @@ from threadpoolctl import threadpool_limits
 __all__ = [
     "BICKLEY_GRID_SHAPE",
     "DOUBLE_GYRE_PARTICLES",
+    "FLOWS",
+    "FLOW_NAMES",
     "TANK_PARTICLES",
     "BickleyJet",
     "Bounds",
     "DoubleGyre",
     "Flow",
+    "FlowModel",
     "Periods",
     "SingleGyre",
     "advect",
     "as_points",
     "grid_particles",
+    "make_flow",
+    "model_of",
+    "paper_count",
     "paper_particles",
     "step",
     "uniform_particles",
@@ -536,13 +542,59 @@ def grid_particles(flow: Flow, nx: int, ny: int) -> FloatArray:
 def paper_particles(flow: Flow, rng: np.random.Generator) -> FloatArray:
     """The paper's initial layout for this kind of flow: 20,000 uniform (double gyre), a
     9,900-point grid (Bickley jet, `BICKLEY_GRID_SHAPE`) or 3,591 uniform (tank gyre)."""
-    if isinstance(flow, DoubleGyre):
-        return uniform_particles(flow, DOUBLE_GYRE_PARTICLES, rng)
-    if isinstance(flow, BickleyJet):
-        return grid_particles(flow, *BICKLEY_GRID_SHAPE)
-    if isinstance(flow, SingleGyre):
-        return uniform_particles(flow, TANK_PARTICLES, rng)
-    raise TypeError(f"no paper layout for {type(flow).__name__}")
+    model = model_of(flow)
+    if model.paper_grid is not None:
+        return grid_particles(flow, *model.paper_grid)
+    return uniform_particles(flow, model.paper_particles, rng)
+
+
+# --------------------------------------------------------------------------------------
+# The registry: every name a command line, a scenario or a benchmark may give a flow.
+
+
+@dataclass(frozen=True)
+class FlowModel:
+    """A named flow model: how to make it, and the paper's particle layout for it."""
+
+    name: str
+    make: type[Flow]
+    summary: str
+    paper_particles: int
+    paper_grid: tuple[int, int] | None = None  # the layout is this grid, not uniform
+
+
+FLOWS: dict[str, FlowModel] = {
+    model.name: model
+    for model in (
+        FlowModel("double_gyre", DoubleGyre, "the paper's time-dependent double gyre",
+                  DOUBLE_GYRE_PARTICLES),
+        FlowModel("bickley_jet", BickleyJet, "the paper's Bickley jet (x wraps)",
+                  BICKLEY_GRID_SHAPE[0] * BICKLEY_GRID_SHAPE[1], BICKLEY_GRID_SHAPE),
+        FlowModel("tank", SingleGyre, "a steady single gyre standing in for the paper's tank",
+                  TANK_PARTICLES),
+    )
+}  # fmt: skip
+FLOW_NAMES = tuple(FLOWS)
+
+
+def make_flow(name: str) -> Flow:
+    """The flow model called ``name`` (one of FLOW_NAMES), with its default parameters."""
+    if name not in FLOWS:
+        raise ValueError(f"unknown flow {name!r}; known: {', '.join(FLOW_NAMES)}")
+    return FLOWS[name].make()
+
+
+def model_of(flow: Flow) -> FlowModel:
+    """The registry entry of a flow instance (a noisy tank model is still the tank)."""
+    for model in FLOWS.values():
+        if isinstance(flow, model.make):
+            return model
+    raise TypeError(f"no registered flow model for {type(flow).__name__}")
+
+
+def paper_count(flow: Flow) -> int:
+    """How many particles the paper's layout of this flow has."""
+    return model_of(flow).paper_particles
 
 
 def _count(value: int, name: str) -> int:

@@ -16,8 +16,8 @@ glider starts again from ``--start``.
 
 Like an observer, a glider keeps its last published fixes (``--history`` fixes, at most
 ``--history-mb`` MiB) and serves them on ``fleet/glider/<id>/history`` for a fusion
-service that resumes from a checkpoint (robots.observer.HistoryServer; the process
-around both is robots.observer.serve_sensor).
+service that resumes from a checkpoint (swarm.wire.history.HistoryServer; the process
+around both is robots.sensors.serve_sensor).
 """
 
 from __future__ import annotations
@@ -34,10 +34,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robots import flows
-from robots.observer import add_history_arguments, history_from_args, sensor_rng, serve_sensor
-from robots.world import FLOW_NAMES, LatestPayload, Rejections, make_flow
+from robots.flows import FLOW_NAMES, make_flow
+from robots.sensors import add_history_arguments, history_from_args, sensor_rng, serve_sensor
 from swarm.wire import keys, schemas
 from swarm.wire.history import History
+from swarm.wire.mailbox import LatestPayload
+from swarm.wire.rejects import RejectCounter
 
 if TYPE_CHECKING:
     import zenoh
@@ -260,7 +262,7 @@ def serve(
     queryable.
     """
     gid = glider.glider_id
-    rejections = Rejections(log, "world truth")
+    rejections = RejectCounter(log, "rejected world truth")
     mailbox = LatestPayload()
 
     def sense(truth: schemas.WorldTruth) -> schemas.GliderFix | None:

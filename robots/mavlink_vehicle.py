@@ -73,7 +73,6 @@ from typing import ClassVar
 
 from robots import boat
 from robots.boat import BoatLimits, BoatState, Command, Pursuit
-from robots.world import Rejections
 from swarm.wire.mavlink import (
     GLOBAL_FRAMES,
     LOCAL_FRAMES,
@@ -83,6 +82,7 @@ from swarm.wire.mavlink import (
     enum_name,
     mavlink,
 )
+from swarm.wire.rejects import RejectCounter
 from swarm.wire.signing import SigningKey, Verifier
 
 log = logging.getLogger(__name__)
@@ -421,7 +421,7 @@ class MavlinkVehicle:
         self.config = config if config is not None else VehicleConfig()
         self.boot_time = boot_time
         self.runner = MissionRunner(self.config)
-        self.rejections = Rejections(log, "MAVLink message")
+        self.rejections = RejectCounter(log, "rejected MAVLink message")
         self.uploads_completed = 0
         self._upload: _Upload | None = None
         self._completed: tuple[tuple[int, int], int, float] | None = None  # partner, count, t

@@ -16,7 +16,7 @@ domain (``--flow`` or ``--domain``) and must start inside it; a still one may be
 anything.
 
 The observer never blocks its session: its truth subscriber puts truths into a small
-queue (robots.world.PayloadQueue, TRUTH_QUEUE entries) and the main thread decodes and
+queue (swarm.wire.mailbox.PayloadQueue, TRUTH_QUEUE entries) and the main thread decodes and
 observes them in order. A queue, not a slot that keeps only the newest truth: with a slot,
 a truth followed by the next before the main thread got to it was lost, and losing the
 world's step 0 that way (the fusion's first snapshot, its reference) left the observer's
@@ -38,11 +38,9 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import queue
 import threading
 import time
-import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -50,17 +48,17 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robots import flows
-from robots.world import (
-    FLOW_NAMES,
-    TRUTH_POLL,
-    LatestPayload,
-    PayloadQueue,
-    Rejections,
-    make_flow,
-    subscribe_truth,
+from robots.flows import FLOW_NAMES, make_flow
+from robots.sensors import (
+    add_history_arguments,
+    history_from_args,
+    sensor_rng,
+    serve_sensor,
 )
 from swarm.wire import keys, schemas
-from swarm.wire.history import AFTER_PARAMETER, DEFAULT_BYTES, DEFAULT_ITEMS, History, parse_after
+from swarm.wire.history import History
+from swarm.wire.mailbox import PayloadQueue
+from swarm.wire.rejects import RejectCounter
 
 if TYPE_CHECKING:
     import zenoh
@@ -174,15 +172,6 @@ def observe(
     return ids[detected].astype(np.int64), seen
 
 
-def sensor_rng(sensor_id: str, seed: int | None) -> np.random.Generator:
-    """The Generator of a sensor: seeded by (crc32 of its id, ``seed`` or 0).
-
-    Reproducible from the command line, and two sensors given the same seed (or none)
-    still draw different numbers.
-    """
-    return np.random.default_rng([zlib.crc32(sensor_id.encode()), 0 if seed is None else seed])
-
-
 @dataclass(frozen=True)
 class ObserverSettings:
     observer_id: str
@@ -254,206 +243,6 @@ class Observer:
         )
         self.seq += 1
         return batch
-
-
-# --------------------------------------------------------------------------------------
-# The history, served, and the sensor process (shared with robots.glider).
-
-
-def add_history_arguments(parser: argparse.ArgumentParser, what: str) -> None:
-    """``--history N`` and ``--history-mb MB``: the bound of the sensor's history."""
-    parser.add_argument(
-        "--history",
-        type=int,
-        default=DEFAULT_ITEMS,
-        metavar="N",
-        help=f"keep the last N published {what} for a restarted fusion to catch up "
-        f"(0: none; default {DEFAULT_ITEMS})",
-    )
-    parser.add_argument(
-        "--history-mb",
-        type=float,
-        default=DEFAULT_BYTES / 2**20,
-        metavar="MB",
-        help=f"and at most MB MiB of them (default {DEFAULT_BYTES / 2**20:g})",
-    )
-
-
-def history_from_args(args: argparse.Namespace) -> History | None:
-    """The History the flags ask for (None for --history 0); ValueError naming the flag."""
-    if args.history < 0:
-        raise ValueError(f"--history must be >= 0, got {args.history}")
-    if not (math.isfinite(args.history_mb) and args.history_mb > 0):
-        raise ValueError(f"--history-mb must be a positive number, got {args.history_mb}")
-    if args.history == 0:
-        return None
-    return History(args.history, max(1, int(args.history_mb * 2**20)))
-
-
-class HistoryServer:
-    """Serves a History on ``key`` (a queryable): ``<key>?after=<t>`` gets every entry with
-    a later world time, one reply each, oldest first, and a reply error at the end when
-    the history no longer reaches back to ``after`` ("history truncated: ...").
-
-    The zenoh callback only queues the query (at most ``max_waiting``; beyond that it is
-    refused at once): a thread of its own replies, so a long answer never stalls the
-    session. Replies carry the payloads exactly as they were published.
-    """
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key: str,
-        history: History,
-        what: str = "entries",
-        *,
-        max_waiting: int = 16,
-    ):
-        self.key = key
-        self.history = history
-        self.what = what
-        self.answered = 0
-        self.refused = 0
-        self._queries: queue.Queue = queue.Queue(maxsize=max_waiting)
-        self._thread = threading.Thread(target=self._loop, name=f"history {key}", daemon=True)
-        self._thread.start()
-        self._queryable = session.declare_queryable(key, self._on_query)
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        try:
-            self._queries.put_nowait(query)
-        except queue.Full:
-            self.refused += 1
-            _refuse(query, b"busy: too many history queries waiting")
-
-    def _loop(self) -> None:
-        while (query := self._queries.get()) is not None:
-            try:
-                with query:
-                    self._answer(query)
-            except Exception:
-                log.exception("answering a history query failed; going on")
-
-    def _answer(self, query: zenoh.Query) -> None:
-        try:
-            after = parse_after(query.parameters.get(AFTER_PARAMETER))
-        except ValueError as exc:
-            self.refused += 1
-            log.warning("refused a history query on %s: %s", self.key, exc)
-            query.reply_err(str(exc).encode())
-            return
-        selection = self.history.since(after)
-        for payload in selection.payloads:
-            query.reply(self.key, payload, encoding=schemas.ENCODING)
-        if not selection.complete:
-            query.reply_err(
-                f"history truncated on {self.key}: asked for t > {after}, the oldest of the "
-                f"{len(self.history)} {self.what} kept is t={selection.oldest}".encode()
-            )
-        self.answered += 1
-        log.info(
-            "history query on %s after t=%s: %d %s%s",
-            self.key,
-            after,
-            len(selection),
-            self.what,
-            "" if selection.complete else " (truncated)",
-        )
-
-    def close(self) -> None:
-        """Undeclare the queryable and stop the thread (queries still waiting are refused)."""
-        try:
-            self._queryable.undeclare()
-        except Exception as exc:  # the session may be closed already
-            log.debug("history queryable undeclare: %s", exc)
-        while True:
-            try:
-                waiting = self._queries.get_nowait()
-            except queue.Empty:
-                break
-            if waiting is not None:
-                _refuse(waiting, b"stopping")
-        self._queries.put(None)
-        self._thread.join(timeout=10.0)
-
-
-def _refuse(query: zenoh.Query, why: bytes) -> None:
-    try:
-        query.reply_err(why)
-    except Exception as exc:
-        log.debug("reply_err: %s", exc)
-    finally:
-        query.drop()
-
-
-def serve_sensor(
-    config: zenoh.Config,
-    stop: threading.Event | None,
-    *,
-    role: str,
-    sensor_id: str,
-    key: str,
-    history_key: str,
-    history: History | None,
-    what: str,
-    mailbox: LatestPayload | PayloadQueue,
-    rejections: Rejections,
-    ready: Callable[[], None],
-    sense: Callable[[schemas.WorldTruth], schemas.ObservationBatch | schemas.GliderFix | None],
-) -> int:
-    """The process of a simulated sensor (observer, glider) until SIGINT/SIGTERM (or
-    ``stop``): the number of messages it published.
-
-    Declares its presence and publisher on ``key``, fills ``mailbox`` from the world's
-    truth, and publishes ``sense(truth)`` of every truth taken from it (None: nothing to
-    publish; ``sense`` counts its own rejections). Malformed truths are rejected
-    ("malformed"), and so is every truth a full PayloadQueue dropped ("queue_full").
-    With ``history``, every message published is kept there and served on
-    ``history_key``. ``ready`` logs that the sensor is up.
-    """
-    from swarm.wire.presence import declare_presence
-    from swarm.wire.session import StopSignal, open_session
-
-    published = 0
-    dropped = 0
-    with StopSignal(event=stop) as stopper, open_session(config) as session:
-        token = declare_presence(session, role, sensor_id)
-        publisher = session.declare_publisher(key, encoding=schemas.ENCODING)
-        subscriber = subscribe_truth(session, mailbox)
-        server = None
-        if history is not None:
-            server = HistoryServer(session, history_key, history, what)
-        ready()
-        try:
-            while not stopper.is_set():
-                payload = mailbox.take(TRUTH_POLL)
-                while isinstance(mailbox, PayloadQueue) and dropped < mailbox.dropped:
-                    dropped += 1
-                    rejections.reject(
-                        "queue_full", f"{mailbox.capacity} truths waiting: dropped the oldest"
-                    )
-                if payload is None:
-                    continue
-                try:
-                    truth = schemas.WorldTruth.from_bytes(payload)
-                except schemas.SchemaError as exc:
-                    rejections.reject("malformed", exc)
-                    continue
-                message = sense(truth)
-                if message is None:
-                    continue
-                payload = message.to_bytes()
-                publisher.put(payload)
-                published += 1
-                if history is not None:
-                    history.append(message.t, payload)
-        finally:
-            if server is not None:
-                server.close()
-            subscriber.undeclare()
-            publisher.undeclare()
-            token.undeclare()
-    return published
 
 
 # --------------------------------------------------------------------------------------
@@ -566,7 +355,7 @@ def serve(
     history queryable.
     """
     oid = observer.settings.observer_id
-    rejections = Rejections(log, "world truth")
+    rejections = RejectCounter(log, "rejected world truth")
     mailbox = PayloadQueue(TRUTH_QUEUE)
 
     def sense(truth: schemas.WorldTruth) -> schemas.ObservationBatch | None:

@@ -37,7 +37,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from robots.observer import FieldOfView, check_field_of_view, check_rates, observe, sensor_rng
+from robots.observer import FieldOfView, check_field_of_view, check_rates, observe
+from robots.sensors import sensor_rng
 from swarm.wire import keys, schemas
 from swarm.wire.pedestrians import PedestrianSequence
 

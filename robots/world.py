@@ -13,11 +13,7 @@ is still published, in order. The truth is published with zenoh's default conges
 control (drop): a slow subscriber loses truths instead of stalling the world.
 
 The pure part is ``initial_state`` and ``advance`` (no zenoh, deterministic for a seeded
-Generator); the process around it is ``serve``. This module also holds the plumbing the
-sensor processes share: ``make_flow`` (the CLI's flow names), the mailboxes a truth
-subscriber fills without ever blocking its session (``LatestPayload``, one slot that keeps
-only the newest truth; ``PayloadQueue``, a few truths in order, the oldest dropped when
-full) and ``Rejections`` (counting and logging refused messages by reason).
+Generator); the process around it is ``serve``.
 """
 
 from __future__ import annotations
@@ -26,8 +22,6 @@ import argparse
 import logging
 import math
 import threading
-from collections import Counter, deque
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -43,22 +37,7 @@ log = logging.getLogger(__name__)
 
 ROLE = "world"
 
-FLOW_NAMES = ("double_gyre", "bickley_jet", "tank")
-"""Flow names of the command line: the paper's double gyre, Bickley jet, and the single
-gyre standing in for its tank (robots.flows.SingleGyre with its defaults)."""
-
 LAYOUTS = ("uniform", "grid", "paper")
-
-
-def make_flow(name: str) -> flows.Flow:
-    """The flow model called ``name`` on the command line (one of FLOW_NAMES)."""
-    if name == "double_gyre":
-        return flows.DoubleGyre()
-    if name == "bickley_jet":
-        return flows.BickleyJet()
-    if name == "tank":
-        return flows.SingleGyre()
-    raise ValueError(f"unknown flow {name!r}; known: {', '.join(FLOW_NAMES)}")
 
 
 # --------------------------------------------------------------------------------------
@@ -110,17 +89,6 @@ def grid_shape(flow: flows.Flow, n: int) -> tuple[int, int]:
     return nx, ny
 
 
-def paper_count(flow: flows.Flow) -> int:
-    """How many particles the paper's layout of this flow has."""
-    if isinstance(flow, flows.BickleyJet):
-        return flows.BICKLEY_GRID_SHAPE[0] * flows.BICKLEY_GRID_SHAPE[1]
-    if isinstance(flow, flows.SingleGyre):
-        return flows.TANK_PARTICLES
-    if isinstance(flow, flows.DoubleGyre):
-        return flows.DOUBLE_GYRE_PARTICLES
-    raise TypeError(f"no paper layout for {type(flow).__name__}")
-
-
 def initial_state(
     flow: flows.Flow, n: int | None, layout: str, rng: np.random.Generator
 ) -> WorldState:
@@ -139,7 +107,7 @@ def initial_state(
             raise ValueError("the grid layout needs a number of particles")
         positions = flows.grid_particles(flow, *grid_shape(flow, n))
     elif layout == "paper":
-        count = paper_count(flow)
+        count = flows.paper_count(flow)
         if n is not None and n != count:
             raise ValueError(
                 f"the paper layout of {type(flow).__name__} has {count} particles, "
@@ -176,131 +144,6 @@ def truth_message(state: WorldState) -> schemas.WorldTruth:
 
 
 # --------------------------------------------------------------------------------------
-# Plumbing shared by the sensor processes.
-
-
-TRUTH_POLL = 0.1
-"""Longest wait of a sensor for a truth before it checks for a stop signal again (s)."""
-
-
-class LatestPayload:
-    """A one-slot mailbox: a zenoh callback puts payloads in, a worker takes the newest.
-
-    ``put`` never blocks (it only swaps a reference under a lock), so a subscriber
-    callback that uses it cannot stall the session however slow the worker is. A payload
-    not taken before the next one arrives is dropped and counted in ``superseded``.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._payload: bytes | None = None
-        self.received = 0
-        self.superseded = 0
-
-    def put(self, payload: bytes) -> None:
-        with self._cond:
-            if self._payload is not None:
-                self.superseded += 1
-            self._payload = payload
-            self.received += 1
-            self._cond.notify()
-
-    def take(self, timeout: float) -> bytes | None:
-        """The newest payload not yet taken, waiting up to ``timeout`` s; None if none came."""
-        with self._cond:
-            if self._payload is None:
-                self._cond.wait_for(lambda: self._payload is not None, timeout)
-            payload, self._payload = self._payload, None
-            return payload
-
-
-class PayloadQueue:
-    """A small FIFO mailbox: a zenoh callback puts payloads in, a worker takes them in order.
-
-    ``put`` never blocks (an append under a lock), so a subscriber callback that uses it
-    cannot stall the session. At most ``capacity`` payloads wait; a ``put`` into a full
-    queue drops the oldest one, counted in ``dropped`` (the worker is that far behind, and
-    the newest is worth more). Unlike LatestPayload, a payload followed by a newer one
-    before the worker got to it is still taken, as long as the worker keeps up on average.
-    """
-
-    def __init__(self, capacity: int = 4) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
-        self.capacity = capacity
-        self._cond = threading.Condition()
-        self._payloads: deque[bytes] = deque()
-        self.received = 0
-        self.dropped = 0
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._payloads)
-
-    def put(self, payload: bytes) -> None:
-        with self._cond:
-            if len(self._payloads) >= self.capacity:
-                self._payloads.popleft()
-                self.dropped += 1
-            self._payloads.append(payload)
-            self.received += 1
-            self._cond.notify()
-
-    def take(self, timeout: float) -> bytes | None:
-        """The oldest payload waiting, waiting up to ``timeout`` s; None if none came."""
-        with self._cond:
-            if not self._payloads:
-                self._cond.wait_for(lambda: bool(self._payloads), timeout)
-            return self._payloads.popleft() if self._payloads else None
-
-
-def subscribe_truth(
-    session: zenoh.Session, mailbox: LatestPayload | PayloadQueue
-) -> zenoh.Subscriber:
-    """Subscribe to the world's truth, putting every payload into ``mailbox``.
-
-    The callback copies the bytes and returns: decoding and all other work is up to the
-    thread that takes from the mailbox.
-    """
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        try:
-            mailbox.put(sample.payload.to_bytes())
-        except Exception:  # never let a callback raise into zenoh
-            log.exception("truth callback failed")
-
-    return session.declare_subscriber(keys.WORLD_TRUTH_KEY, on_sample)
-
-
-class Rejections:
-    """Counts refused messages by reason and logs them without flooding the log.
-
-    The first FIRST_LOGGED of each reason are logged, then one in every EVERY.
-    """
-
-    FIRST_LOGGED = 5
-    EVERY = 100
-
-    def __init__(self, logger: logging.Logger, what: str):
-        self._log, self._what = logger, what
-        self._counts: Counter[str] = Counter()
-
-    def reject(self, reason: str, detail: object) -> None:
-        self._counts[reason] += 1
-        count = self._counts[reason]
-        if count <= self.FIRST_LOGGED or count % self.EVERY == 0:
-            self._log.warning("rejected %s (%s, %d so far): %s", self._what, reason, count, detail)
-
-    @property
-    def counts(self) -> Mapping[str, int]:
-        return dict(self._counts)
-
-    @property
-    def total(self) -> int:
-        return sum(self._counts.values())
-
-
-# --------------------------------------------------------------------------------------
 # The process.
 
 
@@ -322,8 +165,8 @@ class WorldSettings:
         keys.validate_id(self.world_id, "world id")
         if self.model_seed is not None and self.flow != "tank":
             raise ValueError(f"--model-seed is for the tank flow, not {self.flow}")
-        if self.flow not in FLOW_NAMES:
-            raise ValueError(f"unknown flow {self.flow!r}; known: {', '.join(FLOW_NAMES)}")
+        if self.flow not in flows.FLOWS:
+            raise ValueError(f"unknown flow {self.flow!r}; known: {', '.join(flows.FLOW_NAMES)}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"unknown layout {self.layout!r}; known: {', '.join(LAYOUTS)}")
         if self.particles is not None and self.particles < 1:
@@ -345,7 +188,7 @@ class World:
 
     def __init__(self, settings: WorldSettings):
         self.settings = settings
-        self.flow = make_flow(settings.flow)
+        self.flow = flows.make_flow(settings.flow)
         if settings.model_seed is not None:
             # A noisy model of the tank, as the paper computes its sets from: the same draw
             # as `swarm navigate` makes from a Generator seeded so.
@@ -371,7 +214,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument("--id", default="world", help="presence id (default: world)")
-    parser.add_argument("--flow", required=True, choices=FLOW_NAMES, help="flow model")
+    parser.add_argument("--flow", required=True, choices=flows.FLOW_NAMES, help="flow model")
     parser.add_argument(
         "--particles",
         type=int,

@@ -1,4 +1,4 @@
-"""`swarm crowd-live`: a crowd's coherent sets and regions, live, with forgetting.
+"""The crowd service: a crowd's coherent sets and regions, live, with forgetting.
 
 The service subscribes to every aerial observer's ObservationBatch
 (``keys.ALL_OBSERVATIONS``: ``swarm replay`` of a recorded sequence, or ``swarm
@@ -29,25 +29,21 @@ the format of ``swarm crowd``'s sets.
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
-import math
-import os
 import queue
 import threading
 import time
 from collections import Counter
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from estimator.assembly import Rejected, decode_observations
 from estimator.crowd import CrowdEstimate, CrowdMonitor
-from estimator.crowd_cli import _set_dict, add_protocol_arguments, settings_from_args
-from estimator.fusion import RejectCounter, StatusLogger, _drain
 from swarm.wire import keys, schemas
+from swarm.wire.mailbox import drain
+from swarm.wire.presence import PresenceWatcher, declare_presence
+from swarm.wire.rejects import RejectCounter
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +91,7 @@ def estimate_dict(estimate: CrowdEstimate) -> dict[str, Any]:
         "steps": int(fit.window.n_steps),
         "snapshots": fit.n_snapshots,
         "eigenvalues": [float(v) for v in fit.eigenvalues],
-        "sets": [_set_dict(r) for r in estimate.regions],
+        "sets": [r.to_dict() for r in estimate.regions],
     }
 
 
@@ -115,7 +111,7 @@ class CrowdService:
         self.monitor = monitor
         self.process_id = keys.validate_id(process_id, "crowd id")
         self.end_grace = end_grace
-        self.rejects = RejectCounter(log, warn_interval)
+        self.rejects = RejectCounter(log, "rejected message", interval=warn_interval)
         self.done = threading.Event()
         self.latest: CrowdEstimate | None = None
         self.published = 0
@@ -133,8 +129,6 @@ class CrowdService:
         self._token: Any = None
 
     def start(self) -> None:
-        from swarm.wire.presence import PresenceWatcher, declare_presence
-
         session = self.session
         self._publisher = session.declare_publisher(
             keys.crowd_regions_key(self.process_id), encoding=schemas.ENCODING
@@ -194,7 +188,7 @@ class CrowdService:
                 self._maybe_end()
                 continue
             closed = False
-            for batch in [item, *_drain(self._inbox)]:
+            for batch in [item, *drain(self._inbox)]:
                 if batch is _STOP:
                     return
                 closed |= self._absorb(batch)
@@ -282,99 +276,3 @@ class CrowdService:
             f"crowd {self.process_id}: {self.batches} batches, {self.published} estimates "
             f"published (t={t} s: {kinds}), rejected {self.rejects.total}"
         )
-
-
-# --------------------------------------------------------------------------------------
-# CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from swarm.wire.config import add_zenoh_arguments
-
-    parser.add_argument("--id", default="crowd", help="service id (default: crowd)")
-    parser.add_argument("--dt", type=float, default=0.4, help="annotation step, s (0.4)")
-    add_protocol_arguments(parser, single_window=False)
-    parser.add_argument("--out", type=Path, metavar="FILE.json", help="latest estimate at exit")
-    parser.add_argument(
-        "--end-grace",
-        type=float,
-        default=1.0,
-        help="seconds without data, once every observer left, before the last bin closes",
-    )
-    parser.add_argument(
-        "--exit-when-done", action="store_true", help="exit 0 once the data has ended"
-    )
-    parser.add_argument("--status-every", type=float, default=5.0, help="seconds (5)")
-    add_zenoh_arguments(parser)
-
-
-def write_result(path: Path, service: CrowdService) -> None:
-    latest = service.latest
-    out = {
-        "service": service.process_id,
-        "latest": None if latest is None else estimate_dict(latest),
-        "stats": service.stats(),
-        "settings": {**service.monitor.settings.to_dict(), "dt": service.monitor.dt},
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
-def run(args: argparse.Namespace) -> int:
-    from swarm.wire.config import ConfigError, zenoh_config
-    from swarm.wire.session import SessionError, StopSignal, open_session, run_until_signal
-
-    try:
-        keys.validate_id(args.id, "--id")
-        settings = settings_from_args(args)
-        for name in ("end_grace", "status_every"):
-            value = getattr(args, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
-        monitor = CrowdMonitor(settings, args.dt)
-        conf = zenoh_config(args)
-    except (ValueError, ConfigError) as exc:
-        log.error("%s", exc)
-        return 1
-    ok = True
-    try:
-        with StopSignal() as stop, open_session(conf) as session:
-            service = CrowdService(session, monitor, process_id=args.id, end_grace=args.end_grace)
-            try:
-                service.start()
-                log.info(
-                    "crowd %s ready (bins of %g s, window %d bins, decay %g)",
-                    args.id,
-                    settings.bin_seconds(args.dt),
-                    settings.window,
-                    settings.decay,
-                )
-                status = StatusLogger(service, log)
-                next_status = [time.monotonic() + args.status_every]
-
-                def tick() -> None:
-                    if args.exit_when_done and service.done.is_set():
-                        log.info("data ended: exiting")
-                        stop.set()
-                        return
-                    if time.monotonic() >= next_status[0]:
-                        next_status[0] += args.status_every
-                        status()
-
-                run_until_signal(tick, period=0.1, stop=stop)
-            finally:
-                service.close()
-                log.info("%s", service.status_line())
-                if args.out is not None:
-                    try:
-                        write_result(args.out, service)
-                    except OSError as exc:
-                        log.error("cannot write --out %s: %s", args.out, exc)
-                        ok = False
-    except SessionError as exc:
-        log.error("%s", exc)
-        return 1
-    log.info("crowd %s stopped", args.id)
-    return 0 if ok else 1

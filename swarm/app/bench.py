@@ -17,7 +17,10 @@ TARGETS: dict[str, tuple[str, str]] = {
         "estimator.benchmark",
         "Nystrom vs exact vs deeptime KernelCCA (time, memory, agreement); the paper's scale",
     ),
-    "swarm": ("swarm.app.bench_swarm", "the whole swarm as processes: latency, traffic, memory, backlog"),
+    "swarm": (
+        "swarm.app.bench_swarm",
+        "the whole swarm as processes: latency, traffic, memory, backlog",
+    ),
     "soak": (
         "swarm.app.soak",
         "full scale for minutes, random kills and restarts: survival, memory",

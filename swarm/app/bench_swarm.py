@@ -193,8 +193,7 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
 
 def coverage(scenario: Scenario, resolution: int = 400) -> float | None:
     """Fraction of the world's domain inside at least one (initial) field of view."""
-    from robots.world import make_flow
-
+    from robots.flows import make_flow
     if scenario.world is None:
         return None
     (xmin, xmax), (ymin, ymax) = make_flow(scenario.world.flow).bounds

@@ -1,56 +1,20 @@
-"""`swarm certs DIR`: the certificates and access rules of a secure deployment.
+"""Certificates of a secure deployment: a CA of its own and one certificate per process.
 
-A secure deployment (``deploy/secure.toml``) runs its router on TLS only, with mutual
-authentication: every process shows a certificate signed by the deployment's own CA, and
-the router's access control decides what each one may do from the certificate's common
-name. This module makes both halves:
-
-- **Certificates.** ``ensure_certificates(DIR, identities)`` creates a CA in ``DIR``
-  (``ca.pem``, ``ca.key``) unless one is there, and one certificate per identity
-  (``<role>.<id>.pem`` and ``.key``) unless a valid one is there: a process identity is
-  ``(role, id)``, the pair of its presence token, and its certificate's common name is
-  ``<role>/<id>`` (``observer/south``). Every certificate may serve (router) and connect
-  (client), for ``localhost``, ``127.0.0.1`` and any ``hosts`` given: a client checks the
-  router's name against them. Keys are ECDSA P-256, private key files mode 0600. The
-  Python ``cryptography`` package makes them; without it, the ``openssl`` program does.
-  The CA key stays in ``DIR`` so that more certificates can be issued later: in a real
-  deployment keep that directory private.
-- **Access control.** ``access_control(identities)`` is the router's ``access_control``
-  config (zenoh 1.x), made from the swarm's key builders (swarm/keys.py). Everything is
-  denied unless granted:
-
-  * anyone with a certificate of the CA may subscribe, query, and watch presence on
-    ``fleet/**``, and receive what the router forwards; a certificate whose name is not
-    in the list gets only that (read-only);
-  * each process may declare its own presence token (``fleet/presence/<role>/<id>``) and
-    publish, delete, serve queries and reply on its own keys, ``fleet/<role>/<id>/**``
-    (an observer's observations and history, a glider's fixes, a boat's MAVLink out);
-  * services publish on their fixed keys: the world on ``fleet/world/truth``, the fusion
-    on ``fleet/fusion/sets`` and it alone serves ``fleet/fusion/query``; only a planner
-    sends to boats (``fleet/boat/*/mavlink/in``) and publishes mission status;
-  * a boat may not write to its own ``mavlink/in`` (an explicit deny, which wins);
-  * another router (several hosts) may do everything: it relays its clients.
-
-  Enforcement is the router's: a session still hears its own denied puts locally, and
-  peers connected directly to each other bypass it, so a secure deployment is clients of
-  one router (or of routers that hold the same rules). Zenoh checks an error reply
-  against the query's key expression, not the replier's: an observer's "history
-  truncated" error reaches a client that asked ``fleet/observer/<id>/history`` but is
-  dropped for one that asked ``fleet/observer/*/history`` (measured with zenoh 1.10.2;
-  granting that wildcard would let one observer answer for another).
-
-``swarm certs DIR --scenario deploy/secure.toml`` makes the certificates of every process
-of a scenario (and of its ``[security] extra`` identities) and writes the router's rules
-to ``DIR/access_control.json5`` for a router run by hand (``swarm router --acl FILE``);
-``--names observer/o9 ...`` adds identities. Nothing here imports zenoh.
+A process identity is ``(role, id)``, the pair of its presence token; its certificate's
+common name is ``<role>/<id>`` (``observer/south``), which the router's access control
+(swarm.app.access) matches. ``ensure_certificates(DIR, identities)`` creates a CA in
+``DIR`` (``ca.pem``, ``ca.key``) unless one is there, and a certificate per identity
+(``<role>.<id>.pem`` and ``.key``) unless a valid one is there, for ``localhost``,
+``127.0.0.1`` and the ``hosts`` given. Keys are ECDSA P-256, private key files mode 0600,
+made by the ``cryptography`` package or, without it, the ``openssl`` program. The CA key
+stays in ``DIR`` so that more certificates can be issued later: keep that directory
+private. docs/security.md has the whole design.
 """
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import ipaddress
-import json
 import logging
 import os
 import shutil
@@ -59,9 +23,7 @@ import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-from swarm.app import DEPLOY, REPO_ROOT
 from swarm.wire import keys
 
 log = logging.getLogger(__name__)
@@ -70,30 +32,6 @@ CA_NAME = "ca"
 DEFAULT_DAYS = 365
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 RENEW_DAYS = 7  # an existing certificate valid for less than this is issued again
-ACL_FILE = "access_control.json5"
-
-# Message kinds of zenoh 1.x access control.
-PUT, DELETE = "put", "delete"
-SUBSCRIBE, QUERY, QUERYABLE, REPLY = "declare_subscriber", "query", "declare_queryable", "reply"
-TOKEN, LIVELINESS_SUBSCRIBE, LIVELINESS_QUERY = (
-    "liveliness_token",
-    "declare_liveliness_subscriber",
-    "liveliness_query",
-)
-MESSAGES = (
-    PUT,
-    DELETE,
-    SUBSCRIBE,
-    QUERY,
-    QUERYABLE,
-    REPLY,
-    TOKEN,
-    LIVELINESS_SUBSCRIBE,
-    LIVELINESS_QUERY,
-)
-READ = (SUBSCRIBE, QUERY, LIVELINESS_SUBSCRIBE, LIVELINESS_QUERY)
-WRITE = (PUT, DELETE)
-SERVE = (QUERYABLE, REPLY)
 
 # Roles that may not be identities: their own subtree would hold other processes' keys.
 RESERVED_ROLES = frozenset({"presence"})
@@ -236,23 +174,6 @@ def ensure_certificates(
                 continue
         chosen.issue(p.cert, p.key, ca_cert, ca_key, identity.common_name, sans, days)
         report.created.append(identity)
-    return report
-
-
-def ensure_for_scenario(scenario: Any, *, renew: bool = False) -> Report:
-    """``ensure_certificates`` for every identity of a ``[security]`` scenario, in its
-    ``certs`` directory, for its router's host names; also writes the router's rules to
-    ``<certs>/access_control.json5`` (for a router run by hand)."""
-    from swarm.app import scenario as scenario_mod
-
-    security = scenario.security
-    if security is None:
-        raise CertError(f"scenario {scenario.name!r} has no [security] table")
-    identities = scenario_mod.identities(scenario)
-    report = ensure_certificates(
-        security.certs, identities, hosts=scenario_mod.router_hosts(scenario), renew=renew
-    )
-    (security.certs / ACL_FILE).write_text(access_control_json5(identities), encoding="utf-8")
     return report
 
 
@@ -540,165 +461,3 @@ def _san_kind(host: str) -> str:
     except ValueError:
         return "DNS"
     return "IP"
-
-
-# --------------------------------------------------------------------------------------
-# Access control
-
-
-def own_keys(identity: Identity) -> str:
-    """``fleet/<role>/<id>/**``: the keys a process owns (its robot's subtree)."""
-    return f"{keys.ROOT}/{identity.role}/{identity.id}/**"
-
-
-def service_grants(identity: Identity) -> dict[tuple[str, ...], tuple[str, ...]]:
-    """Message kinds -> key expressions a role may write beyond its own keys."""
-    role = identity.role
-    if role == "world":
-        return {WRITE: (keys.WORLD_TRUTH_KEY,)}
-    if role == "fusion":
-        return {WRITE: (keys.FUSION_SETS_KEY,), SERVE: (keys.FUSION_QUERY_KEY,)}
-    if role == "planner":
-        return {WRITE: (keys.BOAT_MAVLINK_IN.wildcard(), keys.ALL_MISSION_STATUS)}
-    if role == "router":
-        return {MESSAGES: (f"{keys.ROOT}/**",)}
-    return {}
-
-
-def access_control(identities: Iterable[Identity]) -> dict[str, Any]:
-    """The router's ``access_control`` config for these identities (see the module doc)."""
-    everything = f"{keys.ROOT}/**"
-    rules: list[dict[str, Any]] = [
-        _rule("forward", "allow", "egress", MESSAGES, [everything]),
-        _rule("read", "allow", "ingress", READ, [everything]),
-    ]
-    subjects: list[dict[str, Any]] = [{"id": "anyone"}]
-    policies: list[dict[str, Any]] = [{"rules": ["forward", "read"], "subjects": ["anyone"]}]
-    for identity in unique_identities(identities):
-        name = identity.common_name
-        mine = [
-            _rule(f"{name}: presence", "allow", "ingress", (TOKEN,), [_presence(identity)]),
-            _rule(f"{name}: own keys", "allow", "ingress", (*WRITE, *SERVE), [own_keys(identity)]),
-        ]
-        for i, (messages, exprs) in enumerate(service_grants(identity).items()):
-            mine.append(_rule(f"{name}: service {i}", "allow", "ingress", messages, exprs))
-        if identity.role == "boat":
-            inbound = keys.boat_mavlink_in_key(identity.id)
-            mine.append(_rule(f"{name}: not its own inbound", "deny", "ingress", WRITE, [inbound]))
-        rules += mine
-        subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append({"rules": [r["id"] for r in mine], "subjects": [name]})
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
-
-
-def access_control_json5(identities: Iterable[Identity]) -> str:
-    """``access_control(...)`` as text for ``swarm router --acl FILE`` (JSON is JSON5)."""
-    header = "// Made by `swarm certs` (swarm/certs.py) from the scenario's processes.\n"
-    return header + json.dumps(access_control(identities), indent=2) + "\n"
-
-
-def _rule(rule_id, permission, flow, messages, key_exprs) -> dict[str, Any]:
-    return {
-        "id": rule_id,
-        "permission": permission,
-        "flows": [flow],
-        "messages": list(messages),
-        "key_exprs": list(key_exprs),
-    }
-
-
-def _presence(identity: Identity) -> str:
-    return keys.presence_key(identity.role, identity.id)
-
-
-# --------------------------------------------------------------------------------------
-# CLI
-
-
-DEFAULT_SCENARIO = DEPLOY / "secure.toml"
-"""The repository's secure scenario: whose processes `swarm certs DIR` certifies by default."""
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("directory", type=Path, metavar="DIR", help="where the files go")
-    parser.add_argument(
-        "--scenario",
-        type=Path,
-        metavar="FILE.toml",
-        help="one certificate per process of this scenario (and its [security] extra); "
-        f"also writes DIR/{ACL_FILE}, the router's access control (default, without "
-        f"--names: {DEFAULT_SCENARIO.relative_to(REPO_ROOT)})",
-    )
-    parser.add_argument(
-        "--names",
-        nargs="+",
-        default=[],
-        metavar="ROLE/ID",
-        help="more identities, e.g. observer/o9 planner/planner",
-    )
-    parser.add_argument(
-        "--host",
-        action="append",
-        default=[],
-        metavar="NAME",
-        help="another name or address of the router the certificates are for, repeatable "
-        f"(always: {', '.join(DEFAULT_HOSTS)})",
-    )
-    parser.add_argument(
-        "--days", type=int, default=DEFAULT_DAYS, help=f"validity (default {DEFAULT_DAYS})"
-    )
-    parser.add_argument(
-        "--renew", action="store_true", help="issue every certificate again (the CA is kept)"
-    )
-
-
-def run(args: argparse.Namespace) -> int:
-    from swarm.app import scenario as scenario_mod
-
-    try:
-        identities: list[Identity] = []
-        hosts = list(args.host)
-        if args.scenario is None and not args.names:
-            args.scenario = DEFAULT_SCENARIO
-            log.info("certificates for the processes of %s", DEFAULT_SCENARIO)
-        if args.scenario is not None:
-            scenario = scenario_mod.load(args.scenario)
-            identities += scenario_mod.identities(scenario)
-            hosts += scenario_mod.router_hosts(scenario)
-            expected = None if scenario.security is None else scenario.security.certs
-            if expected is not None and expected.resolve() != args.directory.resolve():
-                log.warning("%s expects its certificates in %s", args.scenario, expected)
-        identities += [parse_identity(text) for text in args.names]
-        if not identities:
-            log.error("nothing to certify: give --scenario FILE or --names ROLE/ID ...")
-            return 2
-        report = ensure_certificates(
-            args.directory, identities, hosts=hosts, days=args.days, renew=args.renew
-        )
-        if args.scenario is not None:
-            acl = args.directory / ACL_FILE
-            acl.write_text(access_control_json5(identities), encoding="utf-8")
-            log.info("wrote %s (%d identities)", acl, len(unique_identities(identities)))
-    except (CertError, keys.KeyExprError, scenario_mod.ScenarioError) as exc:
-        log.error("%s", exc)
-        return 2
-    except OSError as exc:
-        log.error("%s", exc)
-        return 1
-    log.info(
-        "%s: CA %s; made %d certificate(s), kept %d (%s)",
-        report.directory,
-        "made" if report.ca_created else "kept",
-        len(report.created),
-        len(report.kept),
-        report.backend,
-    )
-    for identity in report.created:
-        log.info("made %s", paths(report.directory, identity).cert)
-    return 0

@@ -158,22 +158,6 @@ class Recorder:
 # --------------------------------------------------------------------- computations
 
 
-def mission_summary(status: schemas.MissionStatus) -> dict[str, Any]:
-    """One boat's mission as JSON values: outcome, time, energy, and what it flew."""
-    return {
-        "planner": status.planner,
-        "outcome": status.state,
-        "detail": status.detail,
-        "time_s": round(status.time_s, 2),
-        "effort": round(status.effort, 5),
-        "motor_on_s": round(status.motor_s, 2),
-        "start": [round(v, 3) for v in status.start],
-        "goal": [round(v, 3) for v in status.goal],
-        "waypoints": np.round(status.waypoints, 3).tolist(),
-        "track": np.round(status.track, 3).tolist(),
-    }
-
-
 def reference_sets(recorder: Recorder) -> tuple[np.ndarray, np.ndarray] | None:
     """The final fused labels at the world's first recorded positions of those particles
     (where each coherent set was at the reference time): ``(positions (n, 2), labels)``,

@@ -58,7 +58,7 @@ from typing import IO, Any
 
 from swarm.app import REPO_ROOT
 from swarm.app import scenario as scenario_mod
-from swarm.app.evaluation import mission_summary, reference_sets
+from swarm.app.evaluation import reference_sets
 from swarm.app.scenario import ProcessPlan, Scenario, ScenarioError
 from swarm.wire.session import StopSignal
 
@@ -584,7 +584,7 @@ class Launcher:
         if s.estimator is not None or s.fusion is not None:
             summary["fusion"] = self._fusion_summary(sets_figure=self._sets_figure(missions))
         if missions:
-            summary["boats"] = {boat: mission_summary(m) for boat, m in missions.items()}
+            summary["boats"] = {boat: m.summary() for boat, m in missions.items()}
             if self.figure is not None and recorder is not None:
                 self._missions_figure(recorder, missions)
         return summary
@@ -745,10 +745,10 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
     if scenario.security is not None:
         # A secure scenario's certificates: the CA and any missing one are made here
         # (existing valid ones are kept), so `swarm up deploy/secure.toml` just works.
-        from swarm.app import certs
+        from swarm.app import certs, certs_cli
 
         try:
-            report = certs.ensure_for_scenario(scenario)
+            report = certs_cli.ensure_for_scenario(scenario)
         except (certs.CertError, OSError) as exc:
             log.error("%s: certificates: %s", args.scenario, exc)
             return 2

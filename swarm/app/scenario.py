@@ -49,7 +49,7 @@ client gets ``--tls-ca`` and its own ``--tls-cert/--tls-key`` (the identity of i
 presence token, ``<role>/<id>``; a ``[[process]]``'s id is the value of ``--id`` in its
 ``args``, else its name; ``{certs}`` in an ``exec`` or ``args`` becomes the directory);
 the router gets its certificate and the access control made from the scenario's
-processes (``certs.access_control``), so adding an observer grants it its keys. The
+processes (``access.access_control``), so adding an observer grants it its keys. The
 launcher's own client (the monitor) connects as ``monitor/launcher``, read-only: the
 zenoh_args carry its flags, and each process's own follow them. ``extra`` lists the
 identities of processes run by hand (``["planner/planner", "boat/1"]``, as wait_for's
@@ -73,6 +73,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from swarm.app import access
 from swarm.app import certs as certs_mod
 from swarm.wire import keys
 
@@ -388,7 +389,7 @@ def plan(
     router_args += zenoh_args
     if security is not None:
         router_args += _tls_args(security, "router", r.id)
-        acl = certs_mod.access_control(identities(scenario))
+        acl = access.access_control(identities(scenario))
         router_args += ["--cfg", "access_control:" + json.dumps(acl, separators=(",", ":"))]
     plans = [
         ProcessPlan(
@@ -852,7 +853,7 @@ def _process(t: _Table) -> ProcessSpec:
     if (command is None) == (program is None):
         raise ScenarioError(t.name("swarm"), "give exactly one of 'swarm' or 'exec'")
     if command is not None:
-        from swarm.cli import COMMANDS  # the CLI table only; imports no subcommand
+        from swarm.app.commands import COMMANDS  # the table only; imports no command
 
         if command not in COMMANDS or command == "up":
             known = ", ".join(c for c in COMMANDS if c != "up")

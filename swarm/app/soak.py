@@ -319,10 +319,10 @@ class Kill:
 
 def supports_checkpoint() -> bool:
     """Whether ``swarm fusion`` takes ``--checkpoint`` (it resumes after a kill)."""
-    from estimator import fusion
+    from estimator.services import fusion_cli
 
     parser = argparse.ArgumentParser()
-    fusion.add_arguments(parser)
+    fusion_cli.add_arguments(parser)
     return "--checkpoint" in parser._option_string_actions
 
 

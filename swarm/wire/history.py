@@ -1,9 +1,8 @@
 """A sensor's bounded history of what it published, so a restarted fusion can catch up.
 
-No zenoh here: :class:`History` is the ring, and the selection by world time a history
-query asks for (``after``: every entry with a later time). The observer and glider
-processes keep one and serve it on a queryable (``keys.observer_history_key(id)``,
-``keys.glider_history_key(id)``; see robots.observer.HistoryServer).
+:class:`History` is the ring and the selection by world time a history query asks for
+(``<key>?after=<t>``: every entry with a later time); :class:`HistoryServer` serves one
+on a queryable (``keys.observer_history_key(id)``, ``keys.glider_history_key(id)``).
 
 The bound. At most ``max_items`` entries and ``max_bytes`` bytes of payload are kept,
 whichever is reached first; the oldest entries go first. An entry larger than
@@ -16,8 +15,8 @@ world step at 10 Hz covers 25.6 s as long as its batches are at most 256 KiB (ab
 particles, 480 KB a batch: 139 entries, 13.9 s). :meth:`History.since` says whether
 its answer is complete (nothing newer than ``after`` was evicted).
 
-Times. Entries are keyed by world time in units of TIME_QUANTUM, as the fusion's
-assembler groups them (estimator.assembly.TIME_QUANTUM, the same value): every process
+Times. Entries are keyed by world time in units of schemas.TIME_QUANTUM, as the fusion's
+assembler groups them: every process
 copies the world's ``t`` from its WorldTruth, so equal times are equal floats. Entries
 are appended in increasing time; an entry whose time is not later than the newest one
 means the world was restarted (step 0 again), and the history starts afresh.
@@ -25,12 +24,17 @@ means the world was restarted (step 0 again), and the history starts afresh.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
-from swarm.wire.schemas import MAX_TIME
+from swarm.wire.queries import QueryWorker
+from swarm.wire.schemas import ENCODING, MAX_TIME, TIME_QUANTUM
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "AFTER_PARAMETER",
@@ -38,14 +42,11 @@ __all__ = [
     "DEFAULT_ITEMS",
     "TIME_QUANTUM",
     "History",
+    "HistoryServer",
     "Selection",
     "parse_after",
     "time_key",
 ]
-
-TIME_QUANTUM = 1e-6
-"""Two world times are one time when they round to the same multiple of this (the value
-of estimator.assembly.TIME_QUANTUM; a test checks that they agree)."""
 
 DEFAULT_ITEMS = 256
 DEFAULT_BYTES = 64 * 1024 * 1024
@@ -173,3 +174,61 @@ class History:
             complete=complete,
             oldest=oldest,
         )
+
+
+class HistoryServer:
+    """Serves a History on ``key``: ``<key>?after=<t>`` gets every entry with a later world
+    time, one reply each, oldest first, and a reply error at the end when the history no
+    longer reaches back to ``after`` ("history truncated: ..."). Replies carry the payloads
+    exactly as they were published; a long answer runs on the worker's thread
+    (swarm.wire.queries), never in a zenoh callback.
+    """
+
+    def __init__(
+        self, session: Any, key: str, history: History, what: str = "entries", *,
+        max_waiting: int = 16,
+    ):  # fmt: skip
+        self.key = key
+        self.history = history
+        self.what = what
+        self.answered = 0
+        self.bad_queries = 0
+        self._worker = QueryWorker(
+            session, key, self._answer, max_waiting=max_waiting,
+            busy=b"busy: too many history queries waiting", name=f"history {key}",
+        )  # fmt: skip
+
+    @property
+    def refused(self) -> int:
+        """Queries refused: malformed, or too many waiting."""
+        return self.bad_queries + self._worker.refused
+
+    def _answer(self, query: Any) -> None:
+        try:
+            after = parse_after(query.parameters.get(AFTER_PARAMETER))
+        except ValueError as exc:
+            self.bad_queries += 1
+            log.warning("refused a history query on %s: %s", self.key, exc)
+            query.reply_err(str(exc).encode())
+            return
+        selection = self.history.since(after)
+        for payload in selection.payloads:
+            query.reply(self.key, payload, encoding=ENCODING)
+        if not selection.complete:
+            query.reply_err(
+                f"history truncated on {self.key}: asked for t > {after}, the oldest of the "
+                f"{len(self.history)} {self.what} kept is t={selection.oldest}".encode()
+            )
+        self.answered += 1
+        log.info(
+            "history query on %s after t=%s: %d %s%s",
+            self.key,
+            after,
+            len(selection),
+            self.what,
+            "" if selection.complete else " (truncated)",
+        )
+
+    def close(self) -> None:
+        """Undeclare the queryable and stop (queries still waiting are refused)."""
+        self._worker.close()

@@ -11,23 +11,18 @@ and it is smaller to import than pymavlink's default ``all``); an explicit
 
 It also holds what the vehicle and the ground station share: ``MissionItem`` (one
 mission item in natural units, with its conversion to and from MISSION_ITEM_INT and the
-older MISSION_ITEM), the frame sets, and ``Codec`` (MAVLink frames to and from bytes,
-for transports such as zenoh that carry raw MAVLink frames). MAVLink 2 signing (keys,
-signing, checking) is in swarm.wire.signing.
+older MISSION_ITEM) and the frame sets. Signing is in swarm.wire.signing, byte links
+(``Codec``, ``connect``) in swarm.wire.links.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from collections.abc import Iterable
+from dataclasses import dataclass
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from swarm.wire.signing import SigningKey
 
 os.environ["MAVLINK20"] = "1"
 os.environ.setdefault("MAVLINK_DIALECT", "common")
@@ -36,6 +31,16 @@ from pymavlink import mavutil  # only now: the environment above must be set fir
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported elsewhere before us
     mavutil.set_dialect(os.environ["MAVLINK_DIALECT"])
+
+__all__ = [
+    "GLOBAL_FRAMES",
+    "LOCAL_FRAMES",
+    "MISSION_FRAME",
+    "Message",
+    "MissionItem",
+    "mavlink",
+    "mavutil",
+]
 
 mavlink = mavutil.mavlink
 """The dialect module (message classes and enums), MAVLink 2."""
@@ -65,6 +70,15 @@ LATLON_SCALE = 1e7
 LOCAL_SCALE = 1e4
 
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+
+
+def default_system_id(boat_id: str) -> int:
+    """The MAVLink system id of a boat: its id if that is a number in 1..254, else 1."""
+    try:
+        number = int(boat_id)
+    except ValueError:
+        return 1
+    return number if 1 <= number <= 254 else 1
 
 
 def enum_name(enum: str, value: int) -> str:
@@ -242,168 +256,3 @@ class MissionItem:
 def renumber(items: Iterable[MissionItem]) -> tuple[MissionItem, ...]:
     """The items with ``seq`` = their index."""
     return tuple(item if item.seq == i else item.with_seq(i) for i, item in enumerate(items))
-
-
-# --------------------------------------------------------------------------------------
-# Bytes on the wire.
-
-
-class _Collector:
-    """A file-like sink for pymavlink's ``MAVLink.send``: keeps what was written."""
-
-    def __init__(self) -> None:
-        self.chunks: list[bytes] = []
-
-    def write(self, data: bytes) -> None:
-        self.chunks.append(bytes(data))
-
-
-@dataclass
-class Codec:
-    """MAVLink 2 frames to and from bytes, for one link (own sequence numbers, own parser).
-
-    ``encode(msg)`` stamps the frame with this end's system and component ids; ``decode``
-    returns every complete message in ``data`` (partial frames wait for the next call).
-    Corrupt frames are skipped and counted in ``bad_frames`` (one per run of skipped
-    bytes), never raised. The decoder resynchronises: a frame that fails its CRC costs
-    one byte, not its declared length, and a partial frame is given up as soon as a
-    complete, valid frame of a known message starts after it, so a stray start byte in
-    one zenoh sample cannot swallow the good frames of the next ones.
-
-    With a ``signing_key`` every encoded frame is signed (swarm.wire.signing.sign_outgoing).
-    ``decode`` never judges signatures: check them with a ``swarm.wire.signing.Verifier``
-    (each decoded message keeps its raw frame, ``get_msgbuf()``).
-    """
-
-    system: int
-    component: int
-    bad_frames: int = 0
-    signing_key: SigningKey | None = field(default=None, repr=False)
-    _sink: _Collector = field(default_factory=_Collector, repr=False)
-    _pending: bytes = field(default=b"", repr=False)
-
-    def __post_init__(self) -> None:
-        self.mav = mavlink.MAVLink(self._sink, srcSystem=self.system, srcComponent=self.component)
-        self.mav.robust_parsing = True
-        if self.signing_key is not None:
-            from swarm.wire.signing import sign_outgoing
-
-            sign_outgoing(self.mav, self.signing_key)
-
-    def encode(self, msg: Message) -> bytes:
-        self._sink.chunks.clear()
-        self.mav.send(msg)
-        return b"".join(self._sink.chunks)
-
-    def encode_all(self, messages: Sequence[Message]) -> bytes:
-        return b"".join(self.encode(m) for m in messages)
-
-    def decode_sample(self, data: bytes) -> list[Message]:
-        """Decode one self-contained sample (a zenoh payload): frames never span samples,
-        so nothing is carried over from the last one, and a partial frame left at the end
-        is counted bad and dropped rather than waited for."""
-        self._pending = b""
-        out = self.decode(data)
-        if self._pending:
-            self.bad_frames += 1
-            self._pending = b""
-        return out
-
-    def decode(self, data: bytes) -> list[Message]:
-        buf = self._pending + bytes(data)
-        out: list[Message] = []
-        at, skipped = 0, False
-        while True:
-            start = _next_marker(buf, at)
-            if start < 0:
-                skipped = skipped or at < len(buf)
-                at = len(buf)
-                break
-            skipped = skipped or start > at
-            length = _frame_length(buf, start)
-            if length is None or len(buf) - start < length:
-                later = self._next_good_frame(buf, start + 1)
-                if later is None:
-                    at = start  # a partial frame: wait for the rest
-                    break
-                skipped, at = True, later
-                continue
-            msg = self._decode_frame(buf[start : start + length])
-            if msg is None:
-                skipped, at = True, start + 1
-                continue
-            if skipped:
-                self.bad_frames += 1
-                skipped = False
-            out.append(msg)
-            at = start + length
-        if skipped:
-            self.bad_frames += 1
-        self._pending = buf[at:]
-        return out
-
-    def _decode_frame(self, frame: bytes) -> Message | None:
-        if frame[0] == mavlink.PROTOCOL_MARKER_V2 and frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
-            return None  # unknown incompatibility flags: not a frame we can read
-        try:
-            return self.mav.decode(bytearray(frame))
-        except Exception:  # MAVError, or pymavlink choking on the bytes: never raised
-            return None
-
-    def _next_good_frame(self, buf: bytes, at: int) -> int | None:
-        """Where the first complete frame of a known message with a good CRC starts."""
-        while (start := _next_marker(buf, at)) >= 0:
-            length = _frame_length(buf, start)
-            if length is not None and len(buf) - start >= length:
-                msg = self._decode_frame(buf[start : start + length])
-                if msg is not None and not isinstance(msg, mavlink.MAVLink_unknown):
-                    return start
-            at = start + 1
-        return None
-
-
-_MARKERS = (mavlink.PROTOCOL_MARKER_V2, mavlink.PROTOCOL_MARKER_V1)
-
-
-def _next_marker(buf: bytes, at: int) -> int:
-    """Index of the next MAVLink 1 or 2 start byte at or after ``at``; -1 if none."""
-    if at < len(buf) and buf[at] in _MARKERS:
-        return at  # the usual case: the next frame starts where the last one ended
-    found = [i for i in (buf.find(m, at) for m in _MARKERS) if i >= 0]
-    return min(found) if found else -1
-
-
-def _frame_length(buf: bytes, start: int) -> int | None:
-    """The length of the frame starting at ``start`` (None until its header is there)."""
-    if buf[start] == mavlink.PROTOCOL_MARKER_V2:
-        if len(buf) - start < 3:
-            return None
-        signed = buf[start + 2] & mavlink.MAVLINK_IFLAG_SIGNED
-        return 10 + buf[start + 1] + 2 + (13 if signed else 0)
-    if len(buf) - start < 2:
-        return None
-    return 6 + buf[start + 1] + 2
-
-
-def connect(
-    url: str,
-    system: int,
-    component: int,
-    *,
-    signing_key: SigningKey | None = None,
-    **kwargs: object,
-) -> mavutil.mavfile:
-    """A pymavlink connection (``udpin:HOST:PORT``, ``udpout:...``, ``tcp:...``, a serial
-    device, ...) speaking MAVLink 2 as ``system``/``component``.
-
-    With a ``signing_key`` it signs all it sends; what it receives is passed up whatever
-    its signature (check it with a ``swarm.wire.signing.Verifier``).
-    """
-    connection = mavutil.mavlink_connection(
-        url, source_system=system, source_component=component, autoreconnect=True, **kwargs
-    )
-    if signing_key is not None:
-        from swarm.wire.signing import sign_outgoing
-
-        sign_outgoing(connection.mav, signing_key)
-    return connection

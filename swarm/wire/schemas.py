@@ -52,6 +52,10 @@ MAX_EIGENVALUES = 256
 MAX_SETS = 1024
 MAX_SOURCES = 1024
 MAX_SOURCE_NAME = 128
+TIME_QUANTUM = 1e-6
+"""Two world times are one time when they round to the same multiple of this (s): every
+process copies the world's ``t`` from its WorldTruth, so equal times are equal floats, and
+the quantum only absorbs a re-computed rounding."""
 MAX_TIME = 1e12  # s (~31,700 years): a world or boat time beyond it is refused, so that
 # every consumer can key, subtract and integrate times without overflow or runaway loops
 MAX_WAYPOINTS = 1000
@@ -804,6 +808,21 @@ class MissionStatus(Message):
     @property
     def final(self) -> bool:
         return self.state in ("reached", "failed")
+
+    def summary(self) -> dict[str, Any]:
+        """The mission as JSON values, rounded for people: outcome, time, energy, path."""
+        return {
+            "planner": self.planner,
+            "outcome": self.state,
+            "detail": self.detail,
+            "time_s": round(self.time_s, 2),
+            "effort": round(self.effort, 5),
+            "motor_on_s": round(self.motor_s, 2),
+            "start": [round(v, 3) for v in self.start],
+            "goal": [round(v, 3) for v in self.goal],
+            "waypoints": np.round(self.waypoints, 3).tolist(),
+            "track": np.round(self.track, 3).tolist(),
+        }
 
     def _wire(self) -> dict[str, Any]:
         return {

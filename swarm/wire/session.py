@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, nullcontext
 from types import FrameType
+from typing import Any
 
 import zenoh
 
@@ -194,3 +195,17 @@ def run_until_signal(
                 next_tick += skipped * period
             stopper.wait(next_tick - now)
         return stopper.received
+
+
+class StatusLogger:
+    """A tick for ``run_until_signal``: logs ``service.status_line()`` unless it is the line
+    logged last (nothing new: stay quiet)."""
+
+    def __init__(self, service: Any, logger: logging.Logger = log):
+        self._service, self._logger, self._last = service, logger, ""
+
+    def __call__(self) -> None:
+        line = self._service.status_line()
+        if line != self._last:
+            self._logger.info("%s", line)
+            self._last = line

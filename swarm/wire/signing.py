@@ -39,7 +39,6 @@ key (which MAVLink uses to mean "signing off") is refused.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import hmac
 import itertools
@@ -55,6 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from swarm.wire.mavlink import Message, mavlink, message_name
+from swarm.wire.rejects import RejectCounter
 
 log = logging.getLogger(__name__)
 
@@ -328,16 +328,13 @@ def signature_fields(frame: bytes) -> tuple[int, int, int, int, int] | None:
 class Verifier:
     """Accepts only frames signed with ``key``: ``check(frame)`` is None for an accepted
     frame, else the reason (one of REASONS). ``accepted`` and ``rejected`` (a Counter by
-    reason) count them; with a ``logger``, rejections are logged (the first 5 of each
-    reason, then one in 100).
+    reason) count them; with a ``logger``, rejections are logged (swarm.wire.rejects:
+    the first of each reason, then at most one line per reason every 5 s).
 
     The signature is checked first; only a frame whose signature holds can move a
     stream's replay window. ``allow_unsigned`` is a set of message ids taken unsigned
     (none by default; MAVLink suggests RADIO_STATUS from a local radio).
     """
-
-    FIRST_LOGGED = 5
-    EVERY = 100
 
     def __init__(
         self,
@@ -363,10 +360,14 @@ class Verifier:
         self.window = window
         self.max_streams = max_streams
         self.allow_unsigned = frozenset(allow_unsigned)
-        self.logger = logger
         self.accepted = 0
-        self.rejected: Counter[str] = Counter()
+        self._rejects = RejectCounter(logger, "rejected MAVLink frame")
         self._streams: OrderedDict[tuple[int, int, int], _Stream] = OrderedDict()
+
+    @property
+    def rejected(self) -> Counter[str]:
+        """Frames refused so far, by reason."""
+        return Counter(self._rejects.counts)
 
     @property
     def streams(self) -> Mapping[tuple[int, int, int], int]:
@@ -380,12 +381,7 @@ class Verifier:
         if reason is None:
             self.accepted += 1
             return None
-        self.rejected[reason] += 1
-        count = self.rejected[reason]
-        if self.logger is not None and (count <= self.FIRST_LOGGED or count % self.EVERY == 0):
-            self.logger.warning(
-                "rejected MAVLink frame (%s, %d so far): %s", reason, count, describe(data)
-            )
+        self._rejects(reason, describe(data))
         return reason
 
     def _reason(self, data: bytes) -> str | None:
@@ -442,33 +438,3 @@ def describe(data: bytes) -> str:
     if data[0] == mavlink.PROTOCOL_MARKER_V2 and len(data) >= HEADER_V2:
         return f"{name} from {data[5]}/{data[6]}"
     return f"{name} from {data[3]}/{data[4]}" if len(data) >= 6 else name
-
-
-# --------------------------------------------------------------------------------------
-# `swarm signing`
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
-    new = sub.add_parser("new", help="write a new key file (a random passphrase, mode 0600)")
-    new.add_argument("file", metavar="FILE")
-    new.add_argument(
-        "--passphrase", help="use this passphrase instead of a random one (8+ characters)"
-    )
-    new.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
-    show = sub.add_parser("show", help="check a key file and log its fingerprint")
-    show.add_argument("file", metavar="FILE")
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        if args.action == "new":
-            key = write_key_file(args.file, args.passphrase, overwrite=args.force)
-            log.info("wrote %s (key %s)", args.file, key.fingerprint)
-        else:
-            key = load_key(args.file)
-            log.info("%s: key %s", args.file, key.fingerprint)
-    except SigningKeyError as exc:
-        log.error("%s", exc)
-        return 2
-    return 0

@@ -1,5 +1,5 @@
-"""Snapshot assembly (estimator.assembly) and the fusion's pure parts (estimator.fusion):
-checks at the boundary, grouping by time, merging, the window, late and duplicate
+"""Snapshot assembly (estimator.assembly) and the fusion's pure parts (estimator.fuser, the
+CLI's checks): checks at the boundary, grouping by time, merging, the window, late and duplicate
 messages, the tracked particles, and the estimator step behind the service. No zenoh."""
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from estimator.assembly import (
     source_name,
     time_key,
 )
-from estimator.fusion import Fuser, RejectCounter, add_arguments, run, summarise_ms
+from estimator.fuser import Fuser, summarise_ms
+from estimator.services.fusion_cli import add_arguments, run
 from robots.flows import DoubleGyre, advect, uniform_particles
 from swarm.wire import keys, schemas
 from swarm.wire.schemas import GliderFix, ObservationBatch, SchemaError
@@ -515,7 +516,7 @@ def test_empty_batches_count_as_reports():
 
 
 # --------------------------------------------------------------------------------------
-# The estimator step behind the service (estimator.fusion, no zenoh)
+# The estimator step behind the service (estimator.fuser, no zenoh)
 
 
 @pytest.fixture(scope="module")
@@ -591,24 +592,6 @@ def test_summarise_ms():
     assert 95.0 <= s["p95"] <= 96.0
 
 
-def test_reject_counter_counts_everything_and_rate_limits_warnings(caplog):
-    now = [0.0]
-    counter = RejectCounter(logging.getLogger("test.rejects"), interval=5.0, clock=lambda: now[0])
-    with caplog.at_level(logging.WARNING, logger="test.rejects"):
-        for _ in range(10):
-            counter("late", "t=1")
-        counter("not_msgpack", "x" * 10_000)
-        now[0] = 6.0
-        counter("late", "t=2")
-    assert counter.counts == {"late": 11, "not_msgpack": 1}
-    assert counter.total == 12
-    messages = [r.getMessage() for r in caplog.records]
-    assert len(messages) == 3
-    assert messages[0] == "rejected (late): t=1"
-    assert len(messages[1]) < 400  # hostile detail cut short
-    assert messages[2] == "rejected (late): t=2 (9 more since the last warning)"
-
-
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
@@ -628,6 +611,6 @@ def test_reject_counter_counts_everything_and_rate_limits_warnings(caplog):
 def test_cli_refuses_bad_flags_before_opening_a_session(flags, message, caplog):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    with caplog.at_level(logging.ERROR, logger="estimator.fusion"):
+    with caplog.at_level(logging.ERROR, logger="estimator.services.fusion_cli"):
         assert run(parser.parse_args(flags)) == 1
     assert message in caplog.text

@@ -17,18 +17,13 @@ import pytest
 
 from estimator import OnlineCoherentSets
 from estimator import checkpoint as ck
-from estimator import fusion as fusion_module
-from estimator.assembly import TIME_QUANTUM, Rejected, SnapshotAssembler
-from estimator.fusion import (
-    CheckpointWriter,
-    Fuser,
-    FusionService,
-    add_arguments,
-    make_estimator,
-    run,
-)
+from estimator.assembly import Rejected, SnapshotAssembler, source_name
+from estimator.fuser import Fuser
+from estimator.services import fusion as fusion_module
+from estimator.services.checkpoints import CheckpointWriter
+from estimator.services.fusion import FusionService
+from estimator.services.fusion_cli import add_arguments, make_estimator, run
 from robots.flows import DoubleGyre, advect, uniform_particles
-from swarm.wire import history
 from swarm.wire.schemas import CoherentSets, ObservationBatch
 
 N = 120
@@ -268,7 +263,7 @@ def test_the_service_refuses_a_corrupt_checkpoint_and_leaves_it_alone(saved, tmp
 
 
 def test_the_service_resumes_only_from_a_checkpoint_of_its_own_flags(gyre, tmp_path, caplog):
-    caplog.set_level(logging.INFO, logger="estimator.fusion")
+    caplog.set_level(logging.INFO, logger="estimator.services.fusion_cli")
     path = tmp_path / "own.ckpt"
     args = fusion_args(tmp_path, "--checkpoint", str(path))
     est = make_estimator(args)
@@ -383,10 +378,6 @@ def test_restore_assembler_needs_a_fresh_assembler(saved):
         ck.restore_assembler(assembler, ck.load(saved))
 
 
-def test_sensor_history_and_assembler_agree_on_the_time_quantum():
-    assert history.TIME_QUANTUM == TIME_QUANTUM
-
-
 def test_the_replay_assembles_the_history_by_world_time_as_the_live_run_did(gyre):
     """FusionService's catch-up without zenoh: the snapshots after a checkpoint, assembled
     from the history (up to the newest time every source sent, then the live messages
@@ -417,11 +408,14 @@ def test_the_replay_assembles_the_history_by_world_time_as_the_live_run_did(gyre
     service.resume_from(checkpoint, checkpoint.build_estimator())
     # History: a's up to step 8, b's up to step 6 (it answered first); then live: b's
     # steps 6 (already in its history), 7 and 8.
-    service._replay = [m for step in range(4, 9) for m in sent(step) if m.observer == "a"]
-    service._replay += [m for step in range(4, 7) for m in sent(step) if m.observer == "b"]
+    def sourced(messages):
+        return [(source_name(m), m) for m in messages]
+
+    service._replay = sourced(m for step in range(4, 9) for m in sent(step) if m.observer == "a")
+    service._replay += sourced(m for step in range(4, 7) for m in sent(step) if m.observer == "b")
     service._live = set(live_sources)
     for step in (6, 7, 8):
-        service._inbox.put(sent(step)[1])
+        service._inbox.put(*sourced([sent(step)[1]]))
     service._inbox.put(fusion_module._STOP)
     service._assemble_loop()
     resumed = []

@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from estimator import OnlineCoherentSets, assembly
 from estimator.assembly import REJECT_REASONS, Rejected, SnapshotAssembler
-from estimator.fusion import Fuser
+from estimator.fuser import Fuser
 from robots import boat
 from robots.boat import BoatState
 from robots.flows import DoubleGyre, SingleGyre
@@ -34,7 +34,8 @@ from robots.glider import Glider
 from robots.mavlink_vehicle import MavlinkVehicle
 from robots.observer import Observer, ObserverSettings
 from swarm.wire import keys, schemas
-from swarm.wire.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.links import Codec
+from swarm.wire.mavlink import MissionItem, mavlink
 from swarm.wire.schemas import SchemaError
 
 from .strategies import (

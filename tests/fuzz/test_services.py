@@ -42,7 +42,8 @@ from robots.flows import DoubleGyre, advect, uniform_particles
 from swarm.app.bench_swarm import read_rss_mb
 from swarm.wire import keys, schemas
 from swarm.wire.history import parse_after
-from swarm.wire.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.links import Codec
+from swarm.wire.mavlink import MissionItem, mavlink
 
 from .strategies import bad_payloads, counted, fuzz_settings, msgpack_values, pack, tried, wire
 from .test_decoders import GCS, mavlink_streams

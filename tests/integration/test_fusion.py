@@ -21,7 +21,8 @@ from conftest import DEFAULT_TIMEOUT, RunningProcess, swarm_command, tcp_endpoin
 from sklearn.metrics import adjusted_rand_score
 
 from estimator import OnlineCoherentSets
-from estimator.fusion import add_arguments, glider_particle_id, run
+from estimator.assembly import glider_particle_id
+from estimator.services.fusion_cli import add_arguments, run
 from robots.flows import DoubleGyre, advect, uniform_particles
 from swarm.wire import keys, schemas
 from swarm.wire.presence import declare_presence
@@ -354,7 +355,9 @@ def test_malformed_messages_are_counted_and_valid_traffic_goes_on(
     assert stats["received"] == 16 + 11
     assert stats["tracked_particles"] == n + 1
     assert stats["updates_published"] == 7
-    fusion.wait_for_line(r"rejected \(not_msgpack\)")  # logged, rate-limited, not raised
+    fusion.wait_for_line(
+        r"rejected message \(not_msgpack, 1 so far\)"
+    )  # logged, rate-limited, not raised
 
 
 def test_an_observer_that_leaves_is_noticed_and_fusion_goes_on(
@@ -426,7 +429,7 @@ def test_late_messages_beyond_the_window_are_dropped_and_counted(
     assert stats["rejected"] == {"late": 1}
     assert stats["accepted"] == 9
     assert stats["snapshots_assembled"] == 5 and stats["open_times"] == 3
-    fusion.wait_for_line(r"rejected \(late\): observer/o3 at t=1")
+    fusion.wait_for_line(r"rejected message \(late, 1 so far\): observer/o3 at t=1")
 
 
 def test_without_a_router_fusion_exits_1_at_once(free_port, caplog):

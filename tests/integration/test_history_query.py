@@ -1,4 +1,4 @@
-"""A sensor's history queryable (robots.observer.HistoryServer) over a real router: the
+"""A sensor's history queryable (swarm.wire.history.HistoryServer) over a real router: the
 selection by ``after``, the order of the replies, the error that says the history is
 truncated, a malformed parameter, and what a fusion's wildcard query gets."""
 
@@ -11,9 +11,8 @@ import pytest
 import zenoh
 from conftest import DEFAULT_TIMEOUT
 
-from robots.observer import HistoryServer
 from swarm.wire import keys, schemas
-from swarm.wire.history import History
+from swarm.wire.history import History, HistoryServer
 
 pytestmark = pytest.mark.integration
 

@@ -1,7 +1,7 @@
 """A secure zenoh deployment on a real router: mutual TLS and access control.
 
-One `swarm router` on ``tls/localhost:<free port>`` holds certificates of a CA made for
-this module (swarm/certs.py) and the access rules made for its identities; raw zenoh
+One `swarm router` on ``tls/localhost:<free port>`` holds certificates made by
+swarm.app.certs and the access rules made for its identities by swarm.app.access; raw zenoh
 clients then try to connect and to publish. A denied message is simply not forwarded, so
 every "cannot publish" check puts the forbidden messages first and then one the same
 session may send (a marker): the router forwards one session's messages in order, so
@@ -20,7 +20,7 @@ import pytest
 import zenoh
 from conftest import REPO_ROOT, RunningProcess, pick_free_port, swarm_command
 
-from swarm.app import certs
+from swarm.app import access, certs, certs_cli
 from swarm.app import router as router_mod
 from swarm.wire import keys
 from swarm.wire.config import TlsFiles, make_config
@@ -39,7 +39,7 @@ def pki(tmp_path_factory):
     """(good, rogue): this deployment's certificate directory and another CA's."""
     good = tmp_path_factory.mktemp("certs")
     certs.ensure_certificates(good, IDENTITIES)
-    (good / certs.ACL_FILE).write_text(certs.access_control_json5(IDENTITIES))
+    (good / certs_cli.ACL_FILE).write_text(access.access_control_json5(IDENTITIES))
     rogue = tmp_path_factory.mktemp("rogue")
     certs.ensure_certificates(rogue, [SOUTH, certs.MONITOR])  # same names, another CA
     return good, rogue
@@ -55,7 +55,7 @@ def secure_router(pki):
     process = RunningProcess(
         swarm_command(
             "router", "--id", "test-router", "-l", endpoint, "--no-shm", *own.args(),
-            "--acl", str(good / certs.ACL_FILE),
+            "--acl", str(good / certs_cli.ACL_FILE),
         ),
         name=f"secure router :{port}",
     )  # fmt: skip

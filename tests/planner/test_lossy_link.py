@@ -31,7 +31,8 @@ import pytest
 from planner import ground
 from robots.boat import BoatState
 from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
-from swarm.wire.mavlink import Codec, Message, MissionItem, mavlink
+from swarm.wire.links import Codec
+from swarm.wire.mavlink import Message, MissionItem, mavlink
 
 log = logging.getLogger(__name__)
 

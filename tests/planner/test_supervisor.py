@@ -13,7 +13,8 @@ from robots.boat import BoatState
 from robots.boat_node import tick
 from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
 from swarm.app import navigate
-from swarm.wire.mavlink import Codec, mavlink
+from swarm.wire.links import Codec
+from swarm.wire.mavlink import mavlink
 
 DT = 0.2
 

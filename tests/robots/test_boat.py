@@ -180,7 +180,7 @@ def test_pursuit_reaches_a_waypoint_in_still_water(heading):
 
 
 def test_system_id_defaults_to_a_numeric_boat_id():
-    from robots.boat_node import default_system_id
+    from swarm.wire.mavlink import default_system_id
 
     assert default_system_id("7") == 7
     assert default_system_id("north-1") == 1

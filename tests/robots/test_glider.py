@@ -12,7 +12,7 @@ import pytest
 
 from robots import flows
 from robots.glider import Glider, add_arguments, advance_glider, glider_fix, run
-from robots.observer import sensor_rng
+from robots.sensors import sensor_rng
 from swarm.wire import schemas
 
 DT = 0.1

@@ -7,7 +7,7 @@ import argparse
 
 import pytest
 
-from robots.observer import add_history_arguments, history_from_args
+from robots.sensors import add_history_arguments, history_from_args
 from swarm.wire.history import History, parse_after
 
 

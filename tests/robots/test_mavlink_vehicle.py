@@ -21,7 +21,8 @@ from robots.mavlink_vehicle import (
     VehicleConfig,
     item_target,
 )
-from swarm.wire.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.links import Codec
+from swarm.wire.mavlink import MissionItem, mavlink
 
 GCS, OTHER_GCS = (255, 190), (250, 190)
 TIMEOUT = 1.0

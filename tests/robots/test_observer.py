@@ -21,11 +21,11 @@ from robots.observer import (
     in_field_of_view,
     observe,
     run,
-    sensor_rng,
     settings_from_args,
 )
-from robots.world import LatestPayload, PayloadQueue
+from robots.sensors import sensor_rng
 from swarm.wire import schemas
+from swarm.wire.mailbox import LatestPayload, PayloadQueue
 
 FOV = (0.5, 1.5, 0.25, 0.75)
 BOX = ((0.0, 2.0), (0.0, 1.0))  # the double gyre's domain
@@ -255,7 +255,7 @@ def test_observer_starts_again_when_the_world_restarts():
 
 
 # --------------------------------------------------------------------------------------
-# The truth queue (robots.world.PayloadQueue, as the observer's process uses it).
+# The truth queue (swarm.wire.mailbox.PayloadQueue, as the observer's process uses it).
 
 
 def test_a_burst_of_truths_is_observed_in_order_from_step_0():

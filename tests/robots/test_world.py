@@ -11,10 +11,8 @@ import numpy as np
 import pytest
 
 from robots import flows
+from robots.flows import FLOW_NAMES, make_flow, paper_count
 from robots.world import (
-    FLOW_NAMES,
-    LatestPayload,
-    Rejections,
     World,
     WorldSettings,
     WorldState,
@@ -22,12 +20,11 @@ from robots.world import (
     advance,
     grid_shape,
     initial_state,
-    make_flow,
-    paper_count,
     run,
     truth_message,
 )
 from swarm.wire import schemas
+from swarm.wire.mailbox import LatestPayload
 
 
 def settings(**changes) -> WorldSettings:
@@ -240,16 +237,3 @@ def test_latest_payload_wakes_a_waiting_taker():
     box.put(b"x")
     taker.join(10.0)
     assert got == [b"x"]
-
-
-def test_rejections_count_by_reason_and_throttle_the_log(caplog):
-    rejections = Rejections(logging.getLogger("test.rejections"), "thing")
-    with caplog.at_level(logging.WARNING, logger="test.rejections"):
-        for i in range(250):
-            rejections.reject("malformed", f"bad {i}")
-        rejections.reject("stale", "old")
-    assert rejections.counts == {"malformed": 250, "stale": 1}
-    assert rejections.total == 251
-    logged = [r.getMessage() for r in caplog.records]
-    assert len(logged) == Rejections.FIRST_LOGGED + 2 + 1  # 5 first, the 100th, 200th; stale
-    assert "rejected thing (malformed, 200 so far): bad 199" in logged

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from swarm.app import certs
+from swarm.app import access, certs, certs_cli
 from swarm.app import scenario as sc
 from swarm.wire import keys
 from swarm.wire.config import ConfigError, TlsFiles, add_zenoh_arguments, make_config, zenoh_config
@@ -238,7 +238,7 @@ IDS = [
 
 @pytest.fixture(scope="module")
 def acl():
-    return certs.access_control(IDS)
+    return access.access_control(IDS)
 
 
 def test_acl_is_well_formed(acl):
@@ -250,11 +250,11 @@ def test_acl_is_well_formed(acl):
         assert set(policy["rules"]) <= set(rule_ids)
         assert set(policy["subjects"]) <= set(subject_ids)
     for rule in acl["rules"]:
-        assert set(rule["messages"]) <= set(certs.MESSAGES)
+        assert set(rule["messages"]) <= set(access.MESSAGES)
         for expr in rule["key_exprs"]:
             zenoh.KeyExpr(expr)  # valid key expressions
     assert {s["id"] for s in acl["subjects"]} == {"anyone"} | {i.common_name for i in IDS}
-    text = certs.access_control_json5(IDS)
+    text = access.access_control_json5(IDS)
     assert json.loads(text.split("\n", 1)[1]) == acl
 
 
@@ -313,7 +313,7 @@ def test_anyone_of_the_ca_may_read_and_receive(acl):
             ("query", keys.ALL_OBSERVER_HISTORY),
         ):
             assert allowed(acl, name, message, key), (name, message)
-        for message in certs.MESSAGES:
+        for message in access.MESSAGES:
             assert allowed(acl, name, message, keys.FUSION_SETS_KEY, flow="egress")
     for message in ("put", "liveliness_token", "declare_queryable"):
         assert not allowed(acl, "monitor/launcher", message, keys.FUSION_SETS_KEY)
@@ -411,7 +411,7 @@ def test_secure_scenario_gives_each_process_its_certificate(tmp_path):
     acl_arg = router[router.index("--cfg") + 1]
     key, _, value = acl_arg.partition(":")
     assert key == "access_control"
-    assert json.loads(value) == certs.access_control(sc.identities(s))
+    assert json.loads(value) == access.access_control(sc.identities(s))
 
 
 def test_secure_scenario_moves_to_another_certificate_directory(tmp_path):
@@ -491,8 +491,8 @@ def test_deploy_secure_is_small_on_tls_localhost():
 
 def run_certs(*argv):
     parser = argparse.ArgumentParser()
-    certs.add_arguments(parser)
-    return certs.run(parser.parse_args([str(a) for a in argv]))
+    certs_cli.add_arguments(parser)
+    return certs_cli.run(parser.parse_args([str(a) for a in argv]))
 
 
 def test_cli_makes_a_scenarios_certificates_and_rules(tmp_path):
@@ -503,8 +503,8 @@ def test_cli_makes_a_scenarios_certificates_and_rules(tmp_path):
         p = certs.paths(out, identity)
         assert common_name(load_cert(p.cert)) == identity.common_name
         assert p.key.is_file()
-    text = (out / certs.ACL_FILE).read_text()
-    assert json.loads(text.split("\n", 1)[1]) == certs.access_control(
+    text = (out / certs_cli.ACL_FILE).read_text()
+    assert json.loads(text.split("\n", 1)[1]) == access.access_control(
         [*sc.identities(s), I("observer", "extra")]
     )
     before = (out / "ca.pem").read_bytes()
@@ -525,21 +525,21 @@ def test_ensure_for_scenario_fills_the_scenarios_directory(tmp_path):
     path = tmp_path / "secure.toml"
     shutil.copy(SECURE, path)
     s = sc.load(path)
-    report = certs.ensure_for_scenario(s)
+    report = certs_cli.ensure_for_scenario(s)
     assert report.directory == tmp_path / "secure" / "certs"
     assert report.ca_created and report.created == list(sc.identities(s))
-    text = (report.directory / certs.ACL_FILE).read_text()
-    assert json.loads(text.split("\n", 1)[1]) == certs.access_control(sc.identities(s))
-    again = certs.ensure_for_scenario(s)
+    text = (report.directory / certs_cli.ACL_FILE).read_text()
+    assert json.loads(text.split("\n", 1)[1]) == access.access_control(sc.identities(s))
+    again = certs_cli.ensure_for_scenario(s)
     assert not again.ca_created and again.created == [] and again.kept == report.created
     with pytest.raises(certs.CertError, match="no \\[security\\]"):
-        certs.ensure_for_scenario(sc.load(REPO_ROOT / "deploy" / "small.toml"))
+        certs_cli.ensure_for_scenario(sc.load(REPO_ROOT / "deploy" / "small.toml"))
 
 
 def test_swarm_certs_defaults_to_the_secure_scenario_and_swarm_up_takes_the_directory(
     tmp_path, capsys
 ):
-    from swarm.app.certs import DEFAULT_SCENARIO
+    from swarm.app.certs_cli import DEFAULT_SCENARIO
     from swarm.cli import main
 
     assert main(["certs", str(tmp_path)]) == 0

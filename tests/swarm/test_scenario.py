@@ -13,7 +13,7 @@ import pytest
 
 from robots.flows import BickleyJet
 from swarm.app import scenario as sc
-from swarm.cli import COMMANDS
+from swarm.app.commands import COMMANDS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = REPO_ROOT / "deploy"

@@ -15,7 +15,8 @@ import pytest
 
 from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
 from swarm.wire import signing
-from swarm.wire.mavlink import Codec, MissionItem, mavlink
+from swarm.wire.links import Codec
+from swarm.wire.mavlink import MissionItem, mavlink
 from swarm.wire.signing import SigningKey, SigningKeyError, Verifier
 
 NOW = 1_800_000_000.0  # a fixed wall clock (2027), seconds since 1970
@@ -180,17 +181,18 @@ def test_a_directory_of_per_boat_keys(tmp_path):
 def test_the_cli_makes_and_checks_key_files(tmp_path, caplog):
     import argparse
 
-    from swarm.cli import COMMANDS
+    from swarm.app import signing_keys
+    from swarm.app.commands import COMMANDS
 
-    assert COMMANDS["signing"][0] == "swarm.wire.signing"
+    assert COMMANDS["signing"][0] == "swarm.app.signing_keys"
     parser = argparse.ArgumentParser()
-    signing.add_arguments(parser)
+    signing_keys.add_arguments(parser)
 
     def swarm_signing(*argv: str) -> int:
-        return signing.run(parser.parse_args(argv))
+        return signing_keys.run(parser.parse_args(argv))
 
     path = tmp_path / "k.key"
-    with caplog.at_level(logging.INFO, logger="swarm.wire.signing"):
+    with caplog.at_level(logging.INFO, logger="swarm.app.signing_keys"):
         assert swarm_signing("new", str(path)) == 0
         assert swarm_signing("show", str(path)) == 0
         fingerprint = signing.load_key(path).fingerprint
@@ -333,7 +335,7 @@ def test_rejections_are_logged_without_flooding(caplog):
         for _ in range(120):
             verifier.check(unsigned.frame(heartbeat()))
     lines = [r.getMessage() for r in caplog.records]
-    assert len(lines) == 5 + 1  # the first five, then the 100th
+    assert len(lines) == 1  # the first; the rest within the same 5 s (swarm.wire.rejects)
     assert lines[0] == "rejected MAVLink frame (unsigned, 1 so far): HEARTBEAT from 255/190"
     assert verifier.rejected == {"unsigned": 120}
 

@@ -37,8 +37,8 @@ def test_slope_per_min_of_a_line():
     ("line", "kind", "expected"),
     [
         pytest.param(
-            "2026 estimator.fusion INFO status: updates=7 snapshots=8 accepted=24 rejected=1 "
-            "late=0 tracked=950 live=glider/g1,observer/se backlog=3",
+            "2026 estimator.services.fusion INFO status: updates=7 snapshots=8 accepted=24 "
+            "rejected=1 late=0 tracked=950 live=glider/g1,observer/se backlog=3",
             "fusion_status",
             {"updates": 7, "snapshots": 8, "backlog": 3, "rejected": 1, "tracked": 950},
             id="fusion-status",

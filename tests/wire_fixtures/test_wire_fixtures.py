@@ -27,5 +27,5 @@ def test_a_checkpoint_written_before_the_move_loads_and_encodes_the_same():
     assert encode(checkpoint) == data
     estimator = checkpoint.build_estimator("checkpoint_v1.bin")
     assert estimator.n_snapshots_ == 3
-    np.testing.assert_array_equal(estimator.labels_, checkpoint.estimator.fitted["labels_"])
+    np.testing.assert_array_equal(estimator.labels_, checkpoint.estimator["fitted"]["labels"])
     assert checkpoint.latest is not None and checkpoint.latest.step == 40

@@ -1,0 +1,508 @@
+"""The fusion service over zenoh: sensors' messages in, CoherentSets out.
+
+The zenoh shell around two zenoh-free parts: the SnapshotAssembler (estimator.assembly)
+and the Fuser (estimator.fuser). Zenoh callbacks only decode, check and enqueue; an
+"assembler" thread releases snapshots, an "estimator" thread fuses and publishes them, and
+a query worker answers ``fleet/fusion/query``. docs/fusion.md explains the threads, the
+presence rules, the published fields, checkpoints and why a resumed run equals an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+from estimator.assembly import (
+    GLIDER_ID_BASE,
+    Rejected,
+    Snapshot,
+    SnapshotAssembler,
+    decode_source,
+    time_key,
+)
+from estimator.checkpoint import FusionCheckpoint, restore_assembler
+from estimator.fuser import Fuser
+from estimator.online import OnlineCoherentSets
+from estimator.services.checkpoints import CheckpointWriter
+from estimator.services.resume import Sourced, fetch_history, replay_plan
+from swarm.wire import keys, roles, schemas
+from swarm.wire.mailbox import drain
+from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
+from swarm.wire.queries import QueryWorker
+from swarm.wire.rejects import RejectCounter
+from swarm.wire.schemas import SchemaError, SetsQuery
+
+log = logging.getLogger(__name__)
+
+ROLE = "fusion"
+_STOP = object()
+_LIVE_CHANGED = object()
+
+
+class FusionService:
+    """The zenoh wrapper around a SnapshotAssembler and a Fuser.
+
+    ``start()`` declares everything on ``session`` and starts the threads; ``close()``
+    undeclares, stops the threads (snapshots still queued are not fused: counted
+    "unprocessed_at_exit"), writes a last checkpoint (with ``checkpoints``) and leaves the
+    session open for the caller to close. ``resume_from`` (before ``start``) goes on from
+    a checkpoint and makes ``start`` replay the sensors' history after it.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        fuser: Fuser,
+        assembler: SnapshotAssembler,
+        *,
+        process_id: str = "fusion",
+        inbox_size: int = 10_000,
+        backlog: int = 64,
+        warn_interval: float = 5.0,
+        checkpoints: CheckpointWriter | None = None,
+        history_wait: float = 2.0,
+        history_timeout: float = 10.0,
+    ):
+        self.session = session
+        self.fuser = fuser
+        self.assembler = assembler
+        self.process_id = keys.validate_id(process_id, "fusion id")
+        self.rejects = RejectCounter(log, "rejected message", interval=warn_interval)
+        self._skips = RejectCounter(log, "skipped snapshot", interval=warn_interval)
+        self._query_warnings = RejectCounter(log, "refused query", interval=warn_interval)
+        self._sources = {r.name: r.source for r in roles.sources()}
+        self._inbox: queue.Queue[Any] = queue.Queue(maxsize=inbox_size)
+        self._work: queue.Queue[Any] = queue.Queue(maxsize=backlog)
+        self._lock = threading.Lock()  # the assembler and the counters below
+        self._live_lock = threading.Lock()
+        self._live: set[str] = set()
+        self._seen: set[str] = set()
+        self._live_version = 0
+        self._counts: Counter[str] = Counter()
+        self._fused_generation: int | None = None
+        self._started = time.monotonic()
+        self._threads: list[threading.Thread] = []
+        self._declared: list[Any] = []
+        self._queries: QueryWorker | None = None
+        self._publisher: Any = None
+        self._watcher: PresenceWatcher | None = None
+        self._token: Any = None
+        self.checkpoints = checkpoints
+        self.history_wait = history_wait
+        self.history_timeout = history_timeout
+        self._since_checkpoint = 0
+        self._last_fused: Snapshot | None = None
+        self._resume_t: float | None = None
+        self._replay: list[Sourced] = []
+        self._replayed: set[tuple[str, int]] = set()
+        self._replay_last: Snapshot | None = None  # the last replayed snapshot released
+        # Resuming: no snapshot is dropped for backlog until the estimator has caught up
+        # with the history and the live messages that queued up meanwhile.
+        self._catching_up = threading.Event()
+        self._replay_done = threading.Event()
+        self._resume: dict[str, Any] | None = None
+        self._heard_cond = threading.Condition()
+        self._heard: set[str] | None = None  # sources heard live, while catching up
+
+    # ------------------------------------------------------------------ resuming
+
+    def resume_from(self, checkpoint: FusionCheckpoint, estimator: OnlineCoherentSets) -> None:
+        """Before ``start``: go on from ``checkpoint`` (whose estimator was built as
+        ``estimator``); ``start`` then replays the sensors' history after its time."""
+        if self._threads:
+            raise RuntimeError("resume_from must come before start")
+        self.fuser.restore(checkpoint, estimator)
+        restore_assembler(self.assembler, checkpoint)
+        self._fused_generation = self.assembler.generation
+        self._resume_t = checkpoint.t
+        self._catching_up.set()
+        self._resume = {
+            "from_t": checkpoint.t,
+            "fused_before": checkpoint.fused,
+            "replayed_messages": 0,
+            "replayed_snapshots": 0,
+            "history_errors": 0,
+            "sources": [],
+        }
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        session = self.session
+        self._publisher = session.declare_publisher(keys.FUSION_SETS_KEY, encoding=schemas.ENCODING)
+        assembler = threading.Thread(target=self._assemble_loop, name="fusion assembler")
+        estimator = threading.Thread(target=self._estimate_loop, name="fusion estimator")
+        self._threads = [assembler, estimator]
+        for thread in self._threads:
+            thread.daemon = True
+        estimator.start()
+        if self._resume_t is None:
+            assembler.start()
+        else:
+            with self._heard_cond:
+                self._heard = set()
+        self._queries = QueryWorker(
+            session, keys.FUSION_QUERY_KEY, self._answer, max_waiting=256,
+            busy=b"fusion busy: too many queries waiting", name="fusion queries",
+        )  # fmt: skip
+        self._watcher = PresenceWatcher(session, on_join=self._on_join, on_leave=self._on_leave)
+        for name, source in self._sources.items():
+            assert source is not None
+            callback = self._sample_callback(name, source)
+            self._declared.append(session.declare_subscriber(source.channel.wildcard(), callback))
+        self._token = declare_presence(session, ROLE, self.process_id)
+        if self._resume_t is not None:
+            try:
+                self._replay = self._fetch_history(self._resume_t)
+            finally:
+                with self._heard_cond:
+                    self._heard = None
+                assembler.start()
+
+    def _fetch_history(self, after: float) -> list[Sourced]:
+        """Every message the live sources' histories hold after world time ``after``, once
+        every live source has been heard live (or ``history_wait`` passed)."""
+        live = {
+            str(p) for p in live_processes(self.session, timeout=2.0) if p.role in self._sources
+        }
+        with self._heard_cond:
+            heard = self._heard_cond.wait_for(
+                lambda: self._heard is not None and live <= self._heard, self.history_wait
+            )
+            missing = sorted(live - (self._heard or set()))
+        if not heard:
+            log.info(
+                "no live data within %g s from %s: asking for the history anyway",
+                self.history_wait,
+                ", ".join(missing),
+            )
+        answer = fetch_history(self.session, after, self.rejects, timeout=self.history_timeout)
+        assert self._resume is not None
+        self._resume["history_errors"] += answer.errors
+        self._resume["sources"] = sorted(answer.answered)
+        if live - answer.answered:
+            log.warning(
+                "no history after t=%g from %s (history off, or nothing sent since): "
+                "whatever they sent after it is lost",
+                after,
+                ", ".join(sorted(live - answer.answered)),
+            )
+        log.info(
+            "history after t=%g: %d messages from %s",
+            after,
+            len(answer.messages),
+            ", ".join(sorted(answer.answered)) or "no source",
+        )
+        return answer.messages
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # already gone with the session
+                log.debug("undeclare: %s", exc)
+        self._declared.clear()
+        if self._watcher is not None:
+            self._watcher.close()
+        # In pipeline order, so that no thread feeds a queue that is being stopped.
+        for thread, q in zip(self._threads, (self._inbox, self._work), strict=True):
+            if q is self._work:
+                with self._lock:
+                    self._counts["unprocessed_at_exit"] = self._work.qsize()
+            drain(q)
+            q.put(_STOP)
+            if thread.ident is None:  # never started (start() failed half-way)
+                continue
+            thread.join(timeout=30.0)
+            if thread.is_alive():
+                log.error("%s did not stop", thread.name)
+        self._threads.clear()
+        if self._queries is not None:
+            self._queries.close(b"fusion stopping")
+        if self.checkpoints is not None:
+            final = None
+            if self._since_checkpoint and self._last_fused is not None:
+                try:
+                    final = self.fuser.checkpoint(self._last_fused)
+                except ValueError as exc:
+                    log.error("no checkpoint at exit: %s", exc)
+            self.checkpoints.close(final)
+        for name in ("_token", "_publisher"):
+            entity = getattr(self, name)
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except Exception as exc:
+                    log.debug("%s undeclare: %s", name, exc)
+                setattr(self, name, None)
+
+    # ------------------------------------------------------------------ zenoh callbacks
+
+    def _sample_callback(self, role: str, source: roles.Source):
+        def on_sample(sample: Any) -> None:
+            key = str(sample.key_expr)
+            try:
+                message = decode_source(source, key, sample.payload)
+                sender = f"{role}/{getattr(message, source.sender)}"
+            except Rejected as exc:
+                self.rejects(exc.reason, f"{key}: {exc.detail}")
+                return
+            except Exception as exc:  # a gap in the checks: still a refusal, never a crash
+                self.rejects("internal", f"{key}: {type(exc).__name__}: {exc}")
+                return
+            if self._heard is not None:  # catching up: note who has been heard live
+                with self._heard_cond:
+                    if self._heard is not None:
+                        self._heard.add(sender)
+                        self._heard_cond.notify_all()
+            try:
+                self._inbox.put_nowait((sender, message))
+            except queue.Full:
+                self.rejects("inbox_full", f"{key}: the assembler is {self._inbox.maxsize} behind")
+
+        return on_sample
+
+    def _on_join(self, process: Any) -> None:
+        self._live_changed(process, joined=True)
+
+    def _on_leave(self, process: Any) -> None:
+        self._live_changed(process, joined=False)
+
+    def _live_changed(self, process: Any, joined: bool) -> None:
+        if process.role not in self._sources:
+            return
+        source = f"{process.role}/{process.id}"
+        with self._live_lock:
+            (self._live.add if joined else self._live.discard)(source)
+            self._seen.add(source)
+            self._live_version += 1
+        log.info("%s %s %s", process.role, process.id, "joined" if joined else "left")
+        try:
+            self._inbox.put_nowait(_LIVE_CHANGED)
+        except queue.Full:
+            pass  # the assembler thread reads the new live set before its next message
+
+    # ------------------------------------------------------------------ threads
+
+    def _assemble_loop(self) -> None:
+        replay, self._replay = self._replay, []
+        try:
+            self._replay_history(replay)
+        except Exception:
+            log.exception("replaying the history failed; going on with live data")
+        self._replay_done.set()
+        applied = -1
+        while (item := self._inbox.get()) is not _STOP:
+            released: list[Snapshot] = []
+            with self._live_lock:
+                version, live = self._live_version, frozenset(self._live)
+            with self._lock:
+                try:
+                    if version != applied:
+                        applied = version
+                        released += self.assembler.set_live(live)
+                    if item is not _LIVE_CHANGED:
+                        source, message = item
+                        if (source, time_key(message.t)) in self._replayed:
+                            self._counts["live_duplicates"] += 1  # replayed from the history
+                        else:
+                            released += self.assembler.add(message, source)
+                except Rejected as exc:
+                    self.rejects(exc.reason, exc.detail)
+                except Exception:
+                    log.exception("assembler failed on a message; going on")
+                    self._counts["assembler_errors"] += 1
+            for snapshot in released:
+                self._submit(snapshot)
+
+    def _replay_history(self, messages: list[Sourced]) -> None:
+        """Assemble the history by world time (docs/fusion.md), before any live data."""
+        plan = replay_plan(messages)
+        if not plan:
+            return
+        self._replayed = {(source, step.key) for step in plan for source, _ in step.messages}
+        snapshots = 0
+        last: Snapshot | None = None
+        for step in plan:
+            released: list[Snapshot] = []
+            with self._lock:
+                for source, message in step.messages:
+                    try:
+                        released += self.assembler.add(message, source)
+                    except Rejected as exc:
+                        self.rejects(exc.reason, f"history: {exc.detail}")
+                if step.complete:
+                    released += self.assembler.flush()
+            if released:
+                last = self._replay_last = released[-1]
+            for snapshot in released:
+                self._submit(snapshot, block=True)
+            snapshots += len(released)
+        assert self._resume is not None
+        self._resume["replayed_messages"] = len(messages)
+        self._resume["replayed_snapshots"] = snapshots
+        log.info(
+            "history replayed: %d messages into %d snapshots, up to t=%s",
+            len(messages),
+            snapshots,
+            "-" if last is None else f"{last.t:g}",
+        )
+
+    def _submit(self, snapshot: Snapshot, block: bool = False) -> None:
+        if snapshot.reference or block or self._catching_up.is_set():
+            self._work.put(snapshot)  # never dropped; waits for the estimator thread
+            return
+        try:
+            self._work.put_nowait(snapshot)
+        except queue.Full:
+            self._skips(
+                "backlog", f"estimator {self._work.maxsize} behind: dropped t={snapshot.t:g}"
+            )
+
+    def _estimate_loop(self) -> None:
+        while (snapshot := self._work.get()) is not _STOP:
+            try:
+                self._estimate(snapshot)
+            except Exception:
+                log.exception("estimator thread failed on t=%g; going on", snapshot.t)
+                with self._lock:
+                    self._counts["estimator_errors"] += 1
+
+    def _estimate(self, snapshot: Snapshot) -> None:
+        if not snapshot.reference and snapshot.generation != self._fused_generation:
+            with self._lock:
+                self._counts["stale"] += 1
+            return
+        try:
+            sets = self.fuser.fuse(snapshot)
+        except ValueError as exc:
+            with self._lock:
+                self._counts["estimator_errors"] += 1
+                if snapshot.reference and self.assembler.generation == snapshot.generation:
+                    self.assembler.reset_tracking()
+            what = "reference" if snapshot.reference else "snapshot"
+            log.error("estimator refused the %s at t=%g: %s", what, snapshot.t, exc)
+            return
+        if snapshot.reference:
+            self._fused_generation = snapshot.generation
+            log.info(
+                "reference at t=%g: tracking %d particles (%d gliders) from %s",
+                snapshot.t,
+                snapshot.ids.size,
+                int((snapshot.ids >= GLIDER_ID_BASE).sum()),
+                ", ".join(snapshot.source_stamps),
+            )
+        else:
+            assert sets is not None
+            self._publisher.put(sets.to_bytes())
+            with self._lock:
+                self._counts["updates_published"] += 1
+            log.debug(
+                "published sets t=%g step=%d n_observed=%d", sets.t, sets.step, sets.n_observed
+            )
+        self._last_fused = snapshot
+        if snapshot is self._replay_last:
+            log.info("caught up: fused the history up to t=%g", snapshot.t)
+        if self._catching_up.is_set() and self._work.empty() and self._inbox.empty():
+            # (Not before the assembler thread has started: it replays, then reads the inbox.)
+            if self._replay_done.is_set():
+                self._catching_up.clear()
+                log.info("caught up with live data at t=%g", snapshot.t)
+        if self.checkpoints is not None:
+            self._since_checkpoint += 1
+            if snapshot.reference or self._since_checkpoint >= self.checkpoints.every:
+                self._offer_checkpoint(snapshot)
+
+    def _offer_checkpoint(self, snapshot: Snapshot) -> None:
+        """Hand the state after ``snapshot`` to the writer (the estimator thread only)."""
+        assert self.checkpoints is not None
+        try:
+            self.checkpoints.offer(self.fuser.checkpoint(snapshot))
+        except ValueError as exc:
+            log.error("cannot checkpoint at t=%g: %s", snapshot.t, exc)
+            return
+        self._since_checkpoint = 0
+
+    def _answer(self, query: Any) -> None:
+        payload = query.payload
+        data = b"" if payload is None else payload.to_bytes()
+        try:
+            request = SetsQuery.from_bytes(data) if data else SetsQuery()
+            reply = self.fuser.query(request.points)
+        except (SchemaError, ValueError) as exc:
+            with self._lock:
+                self._counts["queries_refused"] += 1
+            self._query_warnings("bad query", str(exc))
+            query.reply_err(str(exc)[:1000].encode())
+            return
+        query.reply(keys.FUSION_QUERY_KEY, reply.to_bytes(), encoding=schemas.ENCODING)
+        with self._lock:
+            self._counts["queries_answered"] += 1
+
+    # ------------------------------------------------------------------ reporting
+
+    def stats(self) -> dict[str, Any]:
+        """The counters, as written to ``--stats`` (docs/fusion.md lists them).
+
+        ``received`` = ``accepted`` + the sum of ``rejected`` (by reason; "late" and
+        "duplicate" included).
+        """
+        with self._lock:
+            a = dict(self.assembler.counts)
+            counts = dict(self._counts)
+            tracked = self.assembler.tracked_ids
+            open_times = len(self.assembler.open_times)
+        with self._live_lock:
+            live, seen = sorted(self._live), sorted(self._seen)
+        rejected = self.rejects.counts
+        busy = 0 if self._queries is None else self._queries.refused
+        return {
+            "id": self.process_id,
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "received": a["accepted"] + sum(rejected.values()),
+            "accepted": a["accepted"],
+            "rejected": rejected,
+            "late_dropped": a["late"],
+            "duplicates": a["duplicate"],
+            "snapshots_released": a["released"],
+            "snapshots_assembled": a["assembled"],
+            "snapshots_skipped": {
+                "too_few_observed": a["too_few_observed"],
+                "reference_incomplete": a["reference_incomplete"],
+                "backlog": self._skips.counts.get("backlog", 0),
+                "stale": counts.get("stale", 0),
+            },
+            "snapshots_fused": self.fuser.fused,
+            "reference_fallbacks": a["reference_fallback"],
+            "updates_published": counts.get("updates_published", 0),
+            "estimator_errors": counts.get("estimator_errors", 0),
+            "tracked_particles": 0 if tracked is None else int(tracked.size),
+            "untracked_particles": a["untracked"],
+            "merged_particles": a["merged"],
+            "queries": {
+                "answered": counts.get("queries_answered", 0),
+                "refused": counts.get("queries_refused", 0) + busy,
+            },
+            "sources": {"live": live, "seen": seen},
+            "open_times": open_times,
+            "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
+            "update_ms": self.fuser.update_summary(),
+            "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),
+            "resumed": None
+            if self._resume is None
+            else {**self._resume, "live_duplicates": counts.get("live_duplicates", 0)},
+        }
+
+    def status_line(self) -> str:
+        s = self.stats()
+        return (
+            f"status: updates={s['updates_published']} snapshots={s['snapshots_assembled']} "
+            f"accepted={s['accepted']} rejected={sum(s['rejected'].values())} "
+            f"late={s['late_dropped']} tracked={s['tracked_particles']} "
+            f"live={','.join(s['sources']['live']) or '-'} backlog={self._work.qsize()}"
+        )

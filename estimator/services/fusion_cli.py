@@ -1,0 +1,229 @@
+"""`swarm fusion`: the fusion service's command line (the service is
+estimator.services.fusion; docs/fusion.md has the flags' background)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+from pathlib import Path
+
+from estimator.assembly import REFERENCE_PATIENCE, SnapshotAssembler
+from estimator.checkpoint import CheckpointError, check_compatible
+from estimator.checkpoint import load as load_checkpoint
+from estimator.checks import positive_int, positive_number
+from estimator.fuser import Fuser
+from estimator.kernels import KERNELS
+from estimator.online import OnlineCoherentSets
+from estimator.services.checkpoints import CheckpointWriter
+from estimator.services.fusion import FusionService
+from estimator.solvers import SOLVERS
+from swarm.wire import keys
+from swarm.wire.config import ConfigError, add_zenoh_arguments, zenoh_config
+from swarm.wire.jsonio import write_json
+from swarm.wire.session import (
+    SessionError,
+    StatusLogger,
+    StopSignal,
+    open_session,
+    run_until_signal,
+)
+
+log = logging.getLogger(__name__)
+
+
+def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
+    """The estimator the flags ask for; ValueError naming the flag when one is wrong."""
+    n_sets = positive_int("--n-sets", args.n_sets)
+    positive_number("--sigma", args.sigma)
+    positive_number("--eps", args.eps)
+    n_features = positive_int("--n-features", args.n_features)
+    if n_features < n_sets:
+        raise ValueError(f"--n-features ({n_features}) must be at least --n-sets ({n_sets})")
+    period = None
+    if args.period_x is not None:
+        period = (positive_number("--period-x", args.period_x), None)
+    return OnlineCoherentSets(
+        n_sets=n_sets,
+        kernel=args.kernel,
+        sigma=args.sigma,
+        eps=args.eps,
+        scale_eps=not args.no_scale_eps,
+        centre=args.centre,
+        period=period,
+        solver=args.solver,
+        n_features=n_features,
+        random_state=args.seed,
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--id", default="fusion", help="presence id (default: fusion)")
+    est = parser.add_argument_group("estimator")
+    est.add_argument("--n-sets", type=int, default=3, help="coherent sets (default: 3)")
+    est.add_argument("--kernel", choices=KERNELS, default="gaussian", help="(default: gaussian)")
+    est.add_argument("--sigma", type=float, default=0.75, help="Gaussian bandwidth (0.75)")
+    est.add_argument("--eps", type=float, default=1e-5, help="regulariser (default: 1e-5)")
+    est.add_argument(
+        "--no-scale-eps",
+        action="store_true",
+        help="regularise with eps, not n * eps (the d3s/deeptime convention)",
+    )
+    est.add_argument("--centre", action="store_true", help="centre the Gram matrices")
+    est.add_argument("--solver", choices=SOLVERS, default="nystrom", help="(default: nystrom)")
+    est.add_argument("--n-features", type=int, default=100, help="Nystrom landmarks (100)")
+    est.add_argument(
+        "--period-x", type=float, metavar="P", help="the domain wraps in x with period P"
+    )
+    est.add_argument("--seed", type=int, default=0, help="landmarks and k-means seed (0)")
+    asm = parser.add_argument_group("assembly")
+    asm.add_argument(
+        "--window",
+        type=int,
+        default=5,
+        help="a time is released once messages for more than this many later world times "
+        "came (or every live source reported); default 5",
+    )
+    asm.add_argument(
+        "--min-observed",
+        type=int,
+        default=10,
+        help="skip snapshots with fewer tracked particles observed (default: 10)",
+    )
+    asm.add_argument(
+        "--reference-patience",
+        type=int,
+        default=REFERENCE_PATIENCE,
+        metavar="N",
+        help="the reference (the tracked particles) must hold every live source; after N "
+        "snapshots that miss one, take the best of them anyway (1: the first snapshot; "
+        f"default: {REFERENCE_PATIENCE})",
+    )
+    ck = parser.add_argument_group("checkpoints")
+    ck.add_argument(
+        "--checkpoint",
+        type=Path,
+        metavar="FILE",
+        help="save the learned state to FILE (atomically) and, when FILE exists at start, "
+        "resume from it and replay the sensors' history after it",
+    )
+    ck.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=10,
+        metavar="N",
+        help="snapshots fused between checkpoints (default 10; also one after the "
+        "reference and one at exit)",
+    )
+    ck.add_argument(
+        "--history-wait",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="on resuming, wait at most S s to hear every live sensor before asking for "
+        "their history (default 2)",
+    )
+    parser.add_argument("--stats", type=Path, metavar="FILE.json", help="write counters at exit")
+    parser.add_argument(
+        "--status-every", type=float, default=5.0, help="seconds between status lines (5)"
+    )
+    add_zenoh_arguments(parser)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    if args.window < 0:
+        raise ValueError(f"--window must be >= 0, got {args.window}")
+    if args.reference_patience < 1:
+        raise ValueError(f"--reference-patience must be >= 1, got {args.reference_patience}")
+    if args.min_observed < max(1, args.n_sets):
+        raise ValueError(
+            f"--min-observed ({args.min_observed}) must be at least --n-sets ({args.n_sets}): "
+            "the estimator needs as many particles as sets"
+        )
+    positive_number("--status-every", args.status_every)
+    positive_int("--checkpoint-every", args.checkpoint_every)
+    if not (math.isfinite(args.history_wait) and args.history_wait >= 0):
+        raise ValueError(f"--history-wait must be a number >= 0, got {args.history_wait}")
+    if args.checkpoint is not None:
+        folder = args.checkpoint.resolve().parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            raise ValueError(f"--checkpoint: cannot write into {str(folder)!r}")
+    if args.stats is not None:
+        folder = args.stats.resolve().parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            raise ValueError(f"--stats: cannot write into {str(folder)!r}")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        keys.validate_id(args.id, "--id")
+        check_args(args)
+        estimator = make_estimator(args)
+        assembler = SnapshotAssembler(
+            args.window,
+            min_observed=args.min_observed,
+            reference_patience=args.reference_patience,
+        )
+        conf = zenoh_config(args)
+    except (ValueError, ConfigError) as exc:  # KeyExprError is a ValueError
+        log.error("%s", exc)
+        return 1
+    resume = None
+    if args.checkpoint is not None and args.checkpoint.exists():
+        try:
+            checkpoint = load_checkpoint(args.checkpoint)
+            check_compatible(checkpoint, estimator, args.checkpoint)
+            resume = checkpoint, checkpoint.build_estimator(args.checkpoint)
+        except CheckpointError as exc:
+            log.error("%s; not resuming from it (move it away to start afresh)", exc)
+            return 1
+        log.info(
+            "resuming from checkpoint %s: t=%g, %d snapshots fused, %d particles tracked",
+            args.checkpoint,
+            checkpoint.t,
+            checkpoint.fused,
+            checkpoint.tracked_ids.size,
+        )
+    fuser = Fuser(estimator)
+    ok = True
+    try:
+        with StopSignal() as stop, open_session(conf) as session:
+            writer = None
+            if args.checkpoint is not None:
+                writer = CheckpointWriter(args.checkpoint, args.checkpoint_every)
+            service = FusionService(
+                session,
+                fuser,
+                assembler,
+                process_id=args.id,
+                checkpoints=writer,
+                history_wait=args.history_wait,
+            )
+            if resume is not None:
+                service.resume_from(*resume)
+            try:
+                service.start()
+                log.info(
+                    "fusion ready (id %s, %d sets, window %d, min observed %d)",
+                    args.id,
+                    args.n_sets,
+                    args.window,
+                    args.min_observed,
+                )
+                run_until_signal(StatusLogger(service, log), period=args.status_every, stop=stop)
+            finally:
+                service.close()
+                stats = service.stats()
+                log.info("%s", service.status_line())
+                if args.stats is not None:
+                    try:
+                        write_json(args.stats, stats, sort_keys=True)
+                    except OSError as exc:
+                        log.error("cannot write --stats %s: %s", args.stats, exc)
+                        ok = False
+    except SessionError as exc:
+        log.error("%s", exc)
+        return 1
+    log.info("fusion stopped")
+    return 0 if ok else 1

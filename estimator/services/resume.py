@@ -1,0 +1,106 @@
+"""Resuming the fusion from a checkpoint: ask the sensors' histories for what the fusion
+missed, and put it in the order the live run fused it (docs/fusion.md, "Resuming").
+
+``fetch_history`` is the zenoh part (one ``get`` per sensor role's history queryable);
+``replay_plan`` the pure part: the messages grouped by world time, each time's in source
+order, and the times up to which every answering source has reported (those are released
+at once; later ones stay open for the live messages that complete them).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from estimator.assembly import Rejected, decode_source, time_key
+from swarm.wire import keys, roles, schemas
+from swarm.wire.history import AFTER_PARAMETER
+
+log = logging.getLogger(__name__)
+
+Sourced = tuple[str, schemas.ObservationBatch | schemas.GliderFix]
+"""A message and the sensor that sent it ("<role>/<id>")."""
+
+
+@dataclass
+class HistoryAnswer:
+    messages: list[Sourced] = field(default_factory=list)
+    answered: set[str] = field(default_factory=set)  # sources that sent anything
+    errors: int = 0  # reply errors ("history truncated", a refused query)
+
+
+def fetch_history(
+    session: Any,
+    after: float,
+    reject: Callable[[str, str], None],
+    *,
+    timeout: float = 10.0,
+) -> HistoryAnswer:
+    """Every message the sensors' histories hold after world time ``after``; a reply that
+    does not decode is refused through ``reject(reason, detail)``, never raised."""
+    import zenoh
+
+    answer = HistoryAnswer()
+    for role in roles.sources():
+        source = role.source
+        assert source is not None
+        replies = session.get(
+            f"{source.history.wildcard()}?{AFTER_PARAMETER}={after!r}",
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                text = bytes(reply.err.payload.to_bytes()).decode("utf-8", "replace")
+                answer.errors += 1
+                log.warning("history: %s", text[:300])
+                continue
+            key = str(ok.key_expr)
+            try:
+                sensor = source.history.parse(key)["id"]
+                message = decode_source(source, source.channel.key(id=sensor), ok.payload)
+            except keys.KeyExprError as exc:
+                reject("bad_key", f"history {key}: {exc}")
+                continue
+            except Rejected as exc:
+                reject(exc.reason, f"history {key}: {exc.detail}")
+                continue
+            except Exception as exc:  # a gap in the checks: still a refusal
+                reject("internal", f"history {key}: {type(exc).__name__}: {exc}")
+                continue
+            name = f"{role.name}/{sensor}"
+            answer.answered.add(name)
+            answer.messages.append((name, message))
+    return answer
+
+
+@dataclass(frozen=True)
+class ReplayStep:
+    """One world time of the replay: its messages in source order, and whether every
+    answering source has reported up to it (then the assembler may release it at once)."""
+
+    key: int
+    messages: tuple[Sourced, ...]
+    complete: bool
+
+
+def replay_plan(messages: Iterable[Sourced]) -> list[ReplayStep]:
+    """The history's messages by world time, oldest first; a source's second message for
+    one time is dropped (the first is what the live run kept)."""
+    by_time: dict[int, dict[str, schemas.ObservationBatch | schemas.GliderFix]] = {}
+    newest: dict[str, int] = {}
+    for source, message in messages:
+        key = time_key(message.t)
+        by_time.setdefault(key, {}).setdefault(source, message)
+        newest[source] = max(newest.get(source, key), key)
+    if not by_time:
+        return []
+    complete_until = min(newest.values())
+    return [
+        ReplayStep(key, tuple(sorted(by_time[key].items())), key <= complete_until)
+        for key in sorted(by_time)
+    ]

@@ -1,0 +1,90 @@
+"""A queryable whose queries are answered on a thread of its own.
+
+A zenoh callback must not do long work (it stalls the session), so ``QueryWorker``'s
+callback only queues the query; one worker thread answers them in order. When
+``max_waiting`` queries wait already, a new one is refused at once with an error reply;
+at close, the queries still waiting are refused too. Every query is finalised, so no
+caller ever hangs until its timeout.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+_STOP = object()
+
+
+def refuse(query: Any, why: bytes) -> None:
+    """Answer ``query`` with an error and finalise it."""
+    try:
+        query.reply_err(why)
+    except Exception as exc:  # the session may be closing
+        log.debug("reply_err: %s", exc)
+    finally:
+        query.drop()
+
+
+class QueryWorker:
+    """Declares a queryable on ``key`` and answers each query with ``answer(query)``.
+
+    ``answer`` runs on the worker thread; an exception in it is logged and the worker goes
+    on. ``refused`` counts the queries refused because too many were waiting.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        key: str,
+        answer: Callable[[Any], None],
+        *,
+        max_waiting: int = 16,
+        busy: bytes = b"busy: too many queries waiting",
+        name: str | None = None,
+    ):
+        self.key = key
+        self.refused = 0
+        self._answer = answer
+        self._busy = busy
+        self._queries: queue.Queue[Any] = queue.Queue(maxsize=max_waiting)
+        self._thread = threading.Thread(target=self._loop, name=name or f"queries {key}")
+        self._thread.daemon = True
+        self._thread.start()
+        self._queryable = session.declare_queryable(key, self._on_query)
+
+    def _on_query(self, query: Any) -> None:
+        try:
+            self._queries.put_nowait(query)
+        except queue.Full:
+            self.refused += 1
+            refuse(query, self._busy)
+
+    def _loop(self) -> None:
+        while (query := self._queries.get()) is not _STOP:
+            try:
+                with query:
+                    self._answer(query)
+            except Exception:
+                log.exception("answering a query on %s failed; going on", self.key)
+
+    def close(self, why: bytes = b"stopping") -> None:
+        """Undeclare the queryable, refuse the queries still waiting, stop the thread."""
+        try:
+            self._queryable.undeclare()
+        except Exception as exc:  # the session may be closed already
+            log.debug("queryable %s undeclare: %s", self.key, exc)
+        while True:
+            try:
+                waiting = self._queries.get_nowait()
+            except queue.Empty:
+                break
+            refuse(waiting, why)
+        self._queries.put(_STOP)
+        self._thread.join(timeout=30.0)
+        if self._thread.is_alive():
+            log.error("the query worker of %s did not stop", self.key)

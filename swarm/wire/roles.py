@@ -1,0 +1,139 @@
+"""Every kind of process of the fleet, in one table.
+
+A role is a presence role (``fleet/presence/<role>/<id>``), the first chunk of the keys
+its processes own (``fleet/<role>/<id>/**``) and the role of their certificates. Its entry
+says which ``swarm`` command runs it, what it may write beyond its own keys (the router's
+access control is made from that), and, for a sensor, what it publishes for the fusion.
+The CLI, the scenario files, the certificates, the fusion and the benchmarks all read this
+table; adding a robot kind is one module plus one entry here (CONTRIBUTING.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+from swarm.wire import keys, schemas
+
+
+@dataclass(frozen=True)
+class Source:
+    """What a sensor role publishes for the fusion: messages of type ``message`` on
+    ``channel`` (whose ``{id}`` is the sensor's id, equal to the message's ``sender``
+    field), served again on ``history`` (``?after=<t>``) for a fusion that resumes."""
+
+    channel: keys.Channel
+    history: keys.Channel
+    message: type[schemas.ObservationBatch] | type[schemas.GliderFix]
+    sender: str  # the field of ``message`` that holds the sensor's id
+
+
+@dataclass(frozen=True)
+class Role:
+    """One kind of process. ``module`` defines ``add_arguments(parser)`` and ``run(args)``
+    for ``swarm <command>``; it is imported only when that command runs."""
+
+    name: str
+    summary: str
+    command: str | None = None
+    module: str | None = None
+    source: Source | None = None
+    writes: tuple[str, ...] = ()  # key expressions beyond fleet/<role>/<id>/** it may put
+    serves: tuple[str, ...] = ()  # queryables beyond its own keys
+    # (why, key pattern with {id} for its own id) it may not write, whatever else allows it
+    denied: tuple[tuple[str, str], ...] = ()
+    forwards_everything: bool = False  # a router relays every message of the fleet
+
+    def denied_keys(self, process_id: str) -> tuple[tuple[str, str], ...]:
+        return tuple((why, pattern.format(id=process_id)) for why, pattern in self.denied)
+
+
+OBSERVATIONS = Source(
+    keys.OBSERVATIONS, keys.OBSERVER_HISTORY, schemas.ObservationBatch, sender="observer"
+)
+GLIDER_FIXES = Source(keys.GLIDER_FIX, keys.GLIDER_HISTORY, schemas.GliderFix, sender="glider")
+
+_ROLES = (
+    Role(
+        "router",
+        "the zenoh router the swarm's processes connect to",
+        command="router",
+        module="swarm.app.router",
+        forwards_everything=True,
+    ),
+    Role(
+        "world",
+        "simulated reality: advance particles, publish the truth",
+        command="world",
+        module="robots.world",
+        writes=(keys.WORLD_TRUTH_KEY,),
+    ),
+    Role(
+        "observer",
+        "aerial observer: particles in a field of view",
+        command="observer",
+        module="robots.observer",
+        source=OBSERVATIONS,
+    ),
+    Role(
+        "glider",
+        "drifter carried by the flow: position and velocity fixes",
+        command="glider",
+        module="robots.glider",
+        source=GLIDER_FIXES,
+    ),
+    Role(
+        "boat",
+        "surface vehicle in the flow with a MAVLink 2 autopilot",
+        command="boat",
+        module="robots.boat_node",
+        denied=(("not its own inbound", keys.BOAT_MAVLINK_IN.pattern),),  # the planner's
+    ),
+    Role(
+        "fusion",
+        "fuse observations and glider fixes into coherent sets",
+        command="fusion",
+        module="estimator.services.fusion_cli",
+        writes=(keys.FUSION_SETS_KEY,),
+        serves=(keys.FUSION_QUERY_KEY,),
+    ),
+    Role(
+        "crowd",
+        "live crowd regions from observations, with forgetting",
+        command="crowd-live",
+        module="estimator.services.crowd_live_cli",
+    ),
+    Role(
+        "planner",
+        "plan, upload and follow boat missions from the coherent sets",
+        command="planner",
+        module="planner.node",
+        writes=(keys.BOAT_MAVLINK_IN.wildcard(), keys.ALL_MISSION_STATUS),
+    ),
+    Role("monitor", "the launcher's read-only client (summary, evaluation)"),
+    Role("process", "a scenario's extra process that names no role of its own"),
+)
+
+ROLES: dict[str, Role] = {role.name: role for role in _ROLES}
+
+
+def role(name: str) -> Role:
+    """The role called ``name``; KeyError naming the known ones."""
+    try:
+        return ROLES[name]
+    except KeyError:
+        raise KeyError(f"unknown role {name!r}; known: {', '.join(ROLES)}") from None
+
+
+def sources() -> Iterator[Role]:
+    """The roles whose messages the fusion fuses, in table order."""
+    return (r for r in ROLES.values() if r.source is not None)
+
+
+def source_roles() -> tuple[str, ...]:
+    return tuple(r.name for r in sources())
+
+
+def command_roles() -> Iterator[Role]:
+    """The roles that a ``swarm`` command runs, in table order."""
+    return (r for r in ROLES.values() if r.command is not None)
