@@ -12,7 +12,7 @@ import json
 import threading
 
 import pytest
-from conftest import swarm_command
+from support import swarm_command
 
 from estimator.crowd import CrowdMonitor, CrowdSettings, frames_of
 from swarm.app.scenario import load as load_scenario

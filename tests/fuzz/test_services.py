@@ -33,9 +33,9 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from conftest import RunningProcess, swarm_command
 from hypothesis import assume, given
 from hypothesis import strategies as st
+from support import RunningProcess, swarm_command
 
 from estimator.assembly import Rejected, decode_glider_fix, decode_observations, glider_particle_id
 from robots.flows import DoubleGyre, advect, uniform_particles

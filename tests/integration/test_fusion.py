@@ -17,8 +17,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from conftest import DEFAULT_TIMEOUT, RunningProcess, swarm_command, tcp_endpoint
 from sklearn.metrics import adjusted_rand_score
+from support import DEFAULT_TIMEOUT, RunningProcess, swarm_command, tcp_endpoint
 
 from estimator import OnlineCoherentSets
 from estimator.assembly import glider_particle_id

@@ -20,9 +20,9 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-from conftest import swarm_command
-from resilience import TIMEOUT
 from sklearn.metrics import adjusted_rand_score
+from support import swarm_command
+from support.resilience import TIMEOUT
 
 from estimator import checkpoint as ck
 from swarm.wire import keys, schemas

@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from conftest import DEFAULT_TIMEOUT
+from support import DEFAULT_TIMEOUT
 
 from swarm.wire import keys, schemas
 from swarm.wire.history import History, HistoryServer

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DEFAULT_TIMEOUT, REPO_ROOT, RunningProcess, swarm_command, tcp_endpoint
+from support import DEFAULT_TIMEOUT, REPO_ROOT, RunningProcess, swarm_command, tcp_endpoint
 
 from robots import flows
 from swarm.app import evaluation

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
+from support import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
 
 from planner import ground
 from swarm.wire import signing

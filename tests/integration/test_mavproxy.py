@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from conftest import DEFAULT_TIMEOUT, RunningProcess, pick_free_udp_port, swarm_command
+from support import DEFAULT_TIMEOUT, RunningProcess, pick_free_udp_port, swarm_command
 
 from planner.mission_files import Mission, read_mission, write_mission
 from swarm.wire.mavlink import MissionItem

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import pick_free_udp_port, swarm_command
+from support import pick_free_udp_port, swarm_command
 from test_mavproxy import (  # noqa: F401 (mavproxy: a fixture, used by signed_mavproxy)
     TIMEOUT,
     GroundStation,

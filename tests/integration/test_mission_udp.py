@@ -8,7 +8,7 @@ import math
 import signal
 
 import pytest
-from conftest import DEFAULT_TIMEOUT, pick_free_port, pick_free_udp_port, swarm_command
+from support import DEFAULT_TIMEOUT, pick_free_port, pick_free_udp_port, swarm_command
 
 from planner.mission_files import Mission, format_wpl, read_mission, write_mission
 from swarm.wire.mavlink import MissionItem

@@ -12,7 +12,7 @@ import signal
 import threading
 
 import pytest
-from conftest import DEFAULT_TIMEOUT, swarm_command
+from support import DEFAULT_TIMEOUT, swarm_command
 
 from swarm.wire import keys, schemas
 

@@ -7,7 +7,7 @@ import threading
 import time
 
 import pytest
-from conftest import swarm_command
+from support import swarm_command
 
 from swarm.wire import keys, schemas
 

@@ -15,8 +15,8 @@ import threading
 import time
 
 import pytest
-from conftest import swarm_command
-from resilience import TIMEOUT, liveness_flags
+from support import swarm_command
+from support.resilience import TIMEOUT, liveness_flags
 
 from swarm.wire import keys, schemas
 from swarm.wire.presence import PresenceWatcher, Process

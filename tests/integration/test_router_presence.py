@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import DEFAULT_TIMEOUT, REPO_ROOT, client_config, swarm_command, tcp_endpoint
+from support import DEFAULT_TIMEOUT, REPO_ROOT, client_config, swarm_command, tcp_endpoint
 
 from swarm.app.router import router_config, serve
 from swarm.wire import keys, schemas

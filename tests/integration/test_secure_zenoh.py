@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import REPO_ROOT, RunningProcess, pick_free_port, swarm_command
+from support import REPO_ROOT, RunningProcess, pick_free_port, swarm_command
 
 from swarm.app import access, certs, certs_cli
 from swarm.app import router as router_mod

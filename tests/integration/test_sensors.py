@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-from conftest import DEFAULT_TIMEOUT, swarm_command
+from support import DEFAULT_TIMEOUT, swarm_command
 
 from robots import flows
 from robots.observer import field_of_view_at

@@ -9,7 +9,7 @@ import signal
 import socket
 
 import pytest
-from conftest import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
+from support import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
 
 from planner.mission_files import Mission, format_wpl
 from swarm.wire import signing

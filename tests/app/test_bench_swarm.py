@@ -9,7 +9,7 @@ import os
 import subprocess
 
 import pytest
-from conftest import REPO_ROOT, swarm_command
+from support import REPO_ROOT, swarm_command
 
 from swarm.app import bench_swarm as bm
 from swarm.app import scenario as sc

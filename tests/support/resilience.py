@@ -6,8 +6,7 @@ from __future__ import annotations
 import json
 from datetime import datetime
 
-from conftest import DEFAULT_TIMEOUT
-
+from support.processes import DEFAULT_TIMEOUT
 from swarm.wire.presence import LIVENESS_SETTINGS
 
 TIMEOUT = 3 * DEFAULT_TIMEOUT

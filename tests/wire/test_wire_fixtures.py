@@ -6,8 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from .examples import GROUPS, HERE, read_fixture
+from support.wire_examples import GROUPS, HERE, read_fixture
 
 
 @pytest.mark.parametrize("group", sorted(GROUPS))

@@ -1,9 +1,9 @@
 """Deterministic example messages of every kind that crosses a process boundary.
 
-The bytes these encode to were written to ``tests/wire_fixtures/*.hex`` before the
-restructuring of the house (``python -m tests.wire_fixtures.examples --write``);
-``test_wire_fixtures.py`` checks that today's code still produces exactly those bytes, so
-outside clients (any msgpack reader, any MAVLink ground station) see no change.
+The bytes these encode to were written to ``tests/wire/fixtures/*.hex`` before the house was
+restructured (``python tests/support/wire_examples.py --write``, run from ``tests/``);
+``tests/wire/test_wire_fixtures.py`` checks that today's code still produces exactly those
+bytes, so outside clients (any msgpack reader, any MAVLink ground station) see no change.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1] / "wire" / "fixtures"
 NAN = float("nan")
 
 
