@@ -655,8 +655,29 @@ oneshot = true
     assert p.argv == (sys.executable, "-c", "pass") and p.oneshot
 
 
+@pytest.mark.parametrize(
+    ("path", "registry"),
+    [
+        (("world", "flow"), "flows"),
+        (("estimator", "kernel"), "kernels"),
+        (("estimator", "solver"), "solvers"),
+    ],
+)
+def test_the_names_a_table_takes_are_the_registries(path, registry):
+    """No copied list: a name the registry does not know is refused with the registry's."""
+    from estimator.kernels import KERNELS
+    from estimator.solvers import SOLVERS
+    from robots.flows import FLOW_NAMES
+
+    known = {"flows": FLOW_NAMES, "kernels": KERNELS, "solvers": SOLVERS}[registry]
+    with pytest.raises(sc.ScenarioError) as caught:
+        sc.from_dict(with_changes((path, "nonesuch")))
+    assert caught.value.problem == f"expected one of {', '.join(known)}, got 'nonesuch'"
+
+
 def test_the_particle_cap_is_the_schemas_one():
-    """Copied so that reading a scenario imports neither msgpack nor numpy: kept equal."""
     from swarm.wire import schemas
 
-    assert sc.MAX_PARTICLES == schemas.MAX_PARTICLES
+    data = with_changes((("world", "particles"), schemas.MAX_PARTICLES + 1))
+    with pytest.raises(sc.ScenarioError, match=f"at most {schemas.MAX_PARTICLES} "):
+        sc.from_dict(data)
