@@ -1,61 +1,12 @@
 """Snapshot assembly for the fusion service: messages in, estimator snapshots out. No zenoh.
 
-Observers and gliders report what they saw at a world time ``t``; the online estimator wants
-one (n, 2) array per time, the same n particles in the same row order every time, with a NaN
-row for a particle nobody saw. :class:`SnapshotAssembler` turns one into the other:
-
-- **Grouping by time.** Messages are grouped by world time, times being equal when they
-  round to the same multiple of TIME_QUANTUM (1e-6): every process copies the world's ``t``
-  (``step * dt``) from its WorldTruth, so equal times are equal floats, and the tolerance
-  only absorbs a re-computed rounding. The assembler never needs the world's ``dt``.
-- **Merging.** A particle seen by several sources at one time gets the mean of their
-  positions (noise-free, identical positions stay exactly what they were). Each message's
-  particles are unique already (the schema checks it).
-- **Release.** An open time is released, oldest first, when (a) messages for more than
-  ``window_steps`` later times have arrived, (b) every live source (``set_live``, the
-  fusion service passes the presence tokens of observers and gliders) has reported for it or
-  for a later time, or (c) on :meth:`SnapshotAssembler.flush`. The window counts reported
-  world times, not multiples of ``dt``: with observers that report every K-th world step it
-  spans ``window_steps * K`` steps, no ``dt`` has to be derived, and one message with a
-  wild time (t = 1e9) only takes one slot of the window instead of releasing every open
-  time at once and making all later traffic late. (b) releases the older open times too:
-  a source's messages arrive in order, so a source that reported for a later time will not
-  report for an earlier one any more.
-- **Late, duplicate.** A message for a time already released (or older) is dropped and
-  counted ``late``; a second message from the same source for one time is dropped and
-  counted ``duplicate`` (the first is kept). Out-of-order messages within the window are
-  accepted.
-- **Tracked particles.** The reference (below) is the estimator's first snapshot: its
-  particle ids, sorted, are the tracked particles, and every later snapshot is an (n, 2)
-  array in that order. Gliders are particles too (id ``glider_particle_id(glider)``,
-  >= GLIDER_ID_BASE, so they sort after the world's particles); a glider, or any particle,
-  first seen after the reference is counted ``untracked`` (once per snapshot it appears in)
-  and ignored. A released snapshot with fewer than ``min_observed`` tracked particles (the
-  reference: particles) is skipped (``too_few_observed``); its time still counts as
-  released.
-- **The reference.** A particle missing from the reference is never tracked, so the
-  reference must not be a snapshot that a live source missed (an observer that lost the
-  world's step 0 would otherwise leave its whole region untracked for the run). A released
-  snapshot with at least ``min_observed`` particles becomes the reference only if every
-  source live at its release (``set_live``) reported in it; otherwise it is skipped
-  (``reference_incomplete``, logged) and the next one is considered. A source that leaves
-  meanwhile is no longer waited for. Before any ``set_live`` there is no presence
-  information and the first snapshot with ``min_observed`` particles is the reference.
-  So that a source whose token is live but that never reports (or always misses this
-  time) cannot hold tracking back forever, after ``reference_patience`` consecutive
-  incomplete candidates (default REFERENCE_PATIENCE) the best of them, the one with the
-  most particles (the latest on a tie), becomes the reference anyway, with a warning; if
-  that is not the newest candidate, the newest is then handed on as the first snapshot
-  after it (the ones in between stay skipped). ``reference_patience=1`` is the old rule.
-  ``reference_incomplete`` counts the candidates that were not used; so ``released`` =
-  ``assembled`` + ``too_few_observed`` + ``reference_incomplete`` + the one candidate held
-  as the best so far, if any.
-
-:func:`decode_source` (:func:`decode_observations`, :func:`decode_glider_fix` for the two
-built-in sensor roles) is the check the service runs on each sample before anything is
-queued: it raises :class:`Rejected` with a short reason (one of REJECT_REASONS) for anything
-that does not fit, never anything else.
-"""
+:class:`SnapshotAssembler` groups the sensors' messages by world time, merges particles
+seen twice, releases a time when the window is full or every live source has reported,
+drops late and duplicate messages, and hands on (n, 2) snapshots of the tracked
+particles, a NaN row for one nobody saw; it picks the reference with care so that a
+source that lost one truth cannot leave its region untracked. :func:`decode_source` is
+the check the service runs on every sample first: it raises :class:`Rejected` with one
+of REJECT_REASONS, never anything else. docs/fusion.md has every rule."""
 
 from __future__ import annotations
 

@@ -1,41 +1,9 @@
 """`swarm bench estimator`: what the low-rank solver costs and how close it is to exact.
 
-Everything runs on the double gyre (Gaussian kernel sigma 0.75, 3 sets, the estimator's
-default eps, n_features, regulariser scaling and BLAS threads), with the same seeded
-particles for every solver at a given n. Two parts, one run:
-
-1. Comparison at a few sizes n (default 1,000, 2,000, 4,000):
-
-   - ``nystrom`` (the default solver) and ``exact`` (the paper's dense formula) build the
-     same online operator: reference t = 0, then the snapshots at ``compare_times``
-     (default t = 10 and 20). Their top eigenvalues and labels after the last of them are
-     compared (adjusted Rand index, max |rho^2 - rho^2_exact|). An exact update costs
-     ~60 s at n = 4,000, so the exact solver is timed on those few updates only; the
-     Nystrom estimator then absorbs ``timing_updates`` later snapshots (t = 20.1, 20.2,
-     ...) and its time per update is the median over those.
-   - ``deeptime-kcca`` (deeptime's dense KernelCCA, optional) is an offline, two-snapshot
-     method that centres the Gram matrices and does not scale its regulariser. It is
-     compared with ``exact-offline``: our exact solver with operator="offline",
-     centre=True, scale_eps=False and eps = n * eps_default (the regulariser our default
-     applies), on the same pair (X, Y) = (t = 0, t = ``offline_lag``). deeptime is given
-     epsilon = n * eps_default too. Its eigenvectors are eigenfunction values at the data
-     (G_XX v, see the science notes), so they are clustered, after the same unit-RMS
-     scaling and with the same k-means, as our eigenfunction values. Its ``transform`` of
-     the training data treats them as coefficients instead; the ARI of that clustering is
-     reported too, for information. deeptime runs with the estimator's BLAS thread count
-     (1) by default, like for like; ``--deeptime-blas-threads 0`` leaves the library's
-     default (with 2 threads on a busy 2-core machine its fit was measured 50x slower).
-
-2. Scale: the default solver on the paper's case (n = 20,000, t = 0..20 step 0.1): time of
-   every online update (absorb, solve, cluster, label), total time, peak memory.
-
-Every measurement runs in its own fresh process (multiprocessing "spawn"), so peaks do
-not mix. Memory: the child's resident set after its imports and after receiving its input
-positions is the baseline; the kernel's high-water mark (VmHWM) is then reset (Linux
-/proc/self/clear_refs) and read after the measurement. ``peak_mb`` is the peak minus the
-baseline (what the solver itself needed), ``peak_abs_mb`` the absolute peak of the
-process. Memory is in MiB (2^20 bytes).
-"""
+On the double gyre: Nystrom against the exact solver (and deeptime's dense KernelCCA,
+offline, when installed) at a few sizes, then the default solver at the paper's scale
+(20,000 particles, 201 snapshots), each measurement in a fresh process for its memory
+peak. docs/estimator.md says what is compared and how memory is measured."""
 
 from __future__ import annotations
 

@@ -1,37 +1,11 @@
 """Checkpoints of the fusion service's learned state: written atomically, refused if damaged.
 
-What a checkpoint holds (:class:`FusionCheckpoint`): the estimator's whole learned state
-(its parameters, the reference positions, the solver's landmark order, the running mean,
-the k-means random generator's state, the latest eigenpairs, cluster centres and labels,
-which the next clustering starts from and is renumbered to), the assembler's state needed
-to go on (the tracked particle ids, how many snapshots were handed on since the
-reference), the world time of the last snapshot fused, and the latest published
-CoherentSets. Open (unreleased) times are not kept: a resumed service asks the sensors
-for every message after that world time (swarm.wire.history) and assembles them again.
-
-Derived matrices are not stored but rebuilt from the reference and the landmark order
-(the Nystrom features are n x m: 16 MB at 20,000 particles, where the rest of the state
-is about 2 MB); a digest of them is stored and compared after the rebuild, and a
-mismatch (another BLAS library rounding differently) is logged as a warning.
-
-The file (all integers big-endian)::
-
-    offset  size  field
-    0       8     magic b"FLOWSWCK"
-    8       4     format version (FORMAT_VERSION)
-    12      8     length of the state, in bytes
-    20      32    SHA-256 of the state
-    52      ...   the state: one msgpack map (arrays as {dtype, shape, data} maps)
-
-Nothing is pickled. :func:`load` refuses, with a :class:`CheckpointError` that names the
-file and says what is wrong, a file that is not a checkpoint, of another format version,
-shorter or longer than its header says (a torn write), whose checksum does not match (a
-flipped byte), or whose content does not fit together; it builds everything apart first
-and hands it over only when all of it checked out, so a refused file never half-loads.
-:func:`save` writes a temporary file in the same folder, fsyncs it, renames it over the
-old checkpoint and fsyncs the folder: a crash at any moment leaves the old checkpoint or
-the new one, never a mix.
-"""
+A :class:`FusionCheckpoint` holds the estimator's state (``OnlineCoherentSets.get_state``),
+the assembler's tracked particles and snapshot count, the world time of the last snapshot
+fused and the latest published sets. :func:`save` writes it atomically; :func:`load`
+refuses, with a :class:`CheckpointError` naming the file, anything torn, corrupt, of
+another version or not fitting together. Nothing is pickled. docs/fusion.md has the file
+format."""
 
 from __future__ import annotations
 

@@ -1,30 +1,11 @@
 """The two solvers of the coherent-set operator, behind one interface.
 
-Notation (science notes): X the reference positions (n x d), Y a later snapshot of the
-same particles, G the Gram matrices, eps the regulariser (times the number of particles
-used when ``scale_eps``, as in the paper). The transfer operator of the online method is
-
-    M = (G_XX + n eps I)^-1  mean_i[ B_i ]  G_XX,     B_i = (G_YiYi + n eps I)^-1 G_YiYi ,
-
-and the offline operator is the same with one snapshot in the mean.
-
-A solver is built once on the reference snapshot and then answers three pure questions:
-
-- ``snapshot_term(Y, observed)``: the term one snapshot adds to the running mean,
-- ``solve(mean_term, k)``: the dominant eigenpairs of the operator for a given mean,
-- ``evaluate(points, coefficients)``: eigenfunction values at any positions.
-
-Missing data: a snapshot's term uses only its observed particles. B_i becomes
-``(G_OO + |O| eps I)^-1 G_OO`` on the rows and columns of the observed set O and zero
-elsewhere, so an unseen particle says nothing about where it went in that snapshot while
-the particles that were seen still update the operator. Both solvers do exactly this.
-
-``ExactSolver`` is the paper's dense formula (n x n, O(n^3) per snapshot), the reference
-the tests trust. ``NystromSolver`` factors every Gram matrix through m landmark particles,
-G ~ Phi Phi^T, so that (G + n eps I)^-1 G = Phi (Phi^T Phi + n eps I)^-1 Phi^T and the
-whole running mean lives in an r x r matrix (r <= m): O(n m^2) time and O(n m) memory per
-snapshot. With every particle a landmark it reproduces the exact solver.
-"""
+Built once on the reference snapshot, a solver answers three pure questions:
+``snapshot_term(Y, observed)`` (what one snapshot adds to the running mean, from its
+observed particles only), ``solve(mean_term, k)`` (the dominant eigenpairs) and
+``evaluate(points, coefficients)`` (eigenfunction values anywhere). ``ExactSolver`` is the
+paper's dense formula, the reference the tests trust; ``NystromSolver`` factors every Gram
+matrix through m landmark particles: O(n m^2) per snapshot. docs/estimator.md."""
 
 from __future__ import annotations
 

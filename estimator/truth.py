@@ -1,39 +1,10 @@
 """Reference coherent sets computed from the true flow without the kernel estimators.
 
-Table I scores the online and the offline kernel operators against a "true" clustering. If
-that truth is itself one of the two kernel operators (the offline one at the final lag, say)
-it favours that operator by construction. The functions here give a truth from a different
-discretisation of the same mathematics: Ulam's method for the transfer operator (Froyland,
-Santitissadeekorn and Monahan, "Transport in time-dependent dynamical systems: finite-time
-coherent sets", Chaos 2010). No kernel, bandwidth, regulariser, landmark or tracked particle
-enters: the domain is cut into boxes, each box is seeded with a regular sub-grid of sample
-points that the flow model advects, and P[i, j] is the fraction of box i's samples found in
-box j at the later time.
-
-With the uniform initial measure p, the image measure q = p P and
-L = diag(p)^1/2 P diag(q)^-1/2, the forward-backward operator L L^T is symmetric, has
-eigenvalue 1 with eigenvector sqrt(p), and its next eigenvectors (divided by sqrt(p)) are the
-coherent-set functions of the pair of times. Two truths come from it:
-
-- final lag: L L^T for the pair (t0, t0 + tau) alone, the classical finite-time coherent
-  sets of the interval (the same definition as the offline operator at the final lag);
-- time averaged: L L^T averaged over every snapshot lag, the Ulam counterpart of the time
-  average that the online operator takes and of the dynamic Laplacian (Froyland, "Dynamic
-  isoperimetry and the geometry of Lagrangian coherent structures", Nonlinearity 2015).
-
-The leading ``n_sets`` eigenvectors (the constant one included, as in the uncentred kernel
-operator) are clustered with k-means; a point takes the set of the box it starts in. The box
-size plays the role the kernel bandwidth plays for the estimators: it is the diffusion of
-the discretisation and sets the smallest structure that can be resolved.
-
-For the Bickley jet there is also a truth from the flow's formula alone, with no advection
-(`bickley_cells`): the cells of the stream function of the jet plus its fastest wave, in
-the frame moving with that wave (Rypina et al., "On the Lagrangian dynamics of atmospheric
-zonal jets and the permeability of the stratospheric polar vortex", J. Atmos. Sci. 2007),
-where it is steady: the background north of the jet, a row of cat's-eye vortices, the jet,
-the southern row, the southern background. It is an Eulerian skeleton: it ignores the other
-waves, which drive the chaotic transport that erodes the cat's eyes.
-"""
+Ulam's transfer operator (Froyland, Santitissadeekorn and Monahan, Chaos 2010) from boxes
+of advected samples, for the final lag or averaged over every lag (the discrete dynamic
+Laplacian), and, for the Bickley jet, the cells of its steady stream function in the
+frame of its fastest wave (Rypina et al. 2007). Table I scores the estimators against
+them as well, so its truth does not favour one operator by construction (docs/estimator.md)."""
 
 from __future__ import annotations
 

@@ -1,25 +1,8 @@
 """Baselines for the flow-aware planner: a flow-unaware boat and an energy-optimal oracle.
 
-- ``plan_unaware``: one MAV_CMD_NAV_WAYPOINT (16) at the goal, at full speed: the boat
-  steers straight at it whatever the water does (and gets stuck against a wall current).
-- ``plan_oracle``: knows the TRUE (steady) flow. Graph search on a grid of cell centres
-  (``cell`` m, 16 neighbours: the 8 king moves and the 8 knight moves). Along an edge of
-  length l and direction d in a flow f (at the edge's midpoint) the boat makes ground speed
-  s with velocity through the water w = s d - f; the edge costs
-
-      (l / s) (c_t + |s d - f|^2),
-
-  minimised over s: the unconstrained optimum is s* = sqrt(c_t + |f|^2), clipped to the
-  ground speeds with |s d - f| <= max_speed (an edge with none is dropped). Dijkstra
-  (scipy.sparse.csgraph) from the start's cell gives the path; its vertices (collinear runs
-  merged) become waypoints, each leg preceded by MAV_CMD_DO_CHANGE_SPEED (178, param2 =
-  ``speed_gain`` x the leg's largest planned |w| + ``min_speed``, capped at max_speed). The
-  margin is there because the pursuit law steers at the path rather than crabbing as the
-  plan does: flown at exactly the planned |w| the boat has no slack to hold its line.
-  The defaults (1.3, 0.02 m/s) were chosen by hand on the benchmark's pairs as the
-  lowest-energy values tried that still flew every pair (``swarm navigate``'s oracle
-  success rate checks the defaults; the other values tried are not kept).
-"""
+``plan_unaware`` steers straight at the goal; ``plan_oracle`` knows the true steady flow
+and finds the least-effort path by graph search on a grid (docs/planning.md has the edge
+cost and the speed margins)."""
 
 from __future__ import annotations
 

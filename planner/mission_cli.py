@@ -1,26 +1,9 @@
 """`swarm mission`: upload, download, clear a vehicle's mission, or set its current item.
 
-::
-
-    swarm mission upload udpin:127.0.0.1:14550 mission.plan
-    swarm mission download udpin:127.0.0.1:14550 saved.waypoints
-    swarm mission clear udpin:127.0.0.1:14550
-    swarm mission set-current udpin:127.0.0.1:14550 2
-    swarm mission upload zenoh:1 mission.waypoints -e tcp/127.0.0.1:7447
-
-URL is any pymavlink URL (``udpin:HOST:PORT`` listens for a vehicle sending there, as
-``swarm boat --mavlink udpout:HOST:PORT`` does; ``udpout:HOST:PORT`` speaks to a vehicle
-listening there; ``tcp:HOST:PORT``; a serial device), or ``zenoh:BOAT_ID`` for a boat's
-MAVLink keys through a zenoh router (the standard zenoh flags). FILE is "QGC WPL 110"
-(``.waypoints``, ``.txt``, ...) or QGroundControl ``.plan``, by extension.
-``--signing-key KEYFILE`` signs with that MAVLink 2 key (swarm.wire.signing; the boat's, as
-given to ``swarm boat --signing-key``) and ignores frames not signed with it.
-
-The command waits for the vehicle's HEARTBEAT (``--wait`` s; ``--system-id`` picks one
-vehicle, else the first heard), then runs the protocol with ``--timeout`` s per answer
-and ``--retries`` re-sends (planner.ground). Exit status: 0 done, 1 the vehicle refused or
-did not answer (the message says what was awaited), 2 bad arguments or file.
-"""
+``swarm mission upload URL FILE`` (URL: a pymavlink URL or ``zenoh:BOAT_ID``; FILE: QGC
+WPL or ``.plan``), ``download``, ``clear``, ``set-current``; ``--signing-key`` signs.
+Exit status: 0 done, 1 the vehicle refused or did not answer, 2 bad arguments or file
+(docs/planning.md)."""
 
 from __future__ import annotations
 

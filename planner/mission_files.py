@@ -1,26 +1,9 @@
 """Mission files: "QGC WPL 110" plain text and QGroundControl ``.plan`` JSON.
 
-Both hold the same thing, a list of MAVLink mission items (``swarm.wire.mavlink.MissionItem``:
-frame, command, param1..4, x/y/z, current, autocontinue), so a mission read from one can
-be written to the other. x/y are what the frame says: latitude/longitude in degrees in
-the global frames (3, the older 6, ...), metres north/east in MAV_FRAME_LOCAL_NED (1),
-plain params 5/6 in MAV_FRAME_MISSION (2).
-
-- ``QGC WPL 110``: a header line, then one tab-separated line per item: index, current,
-  frame, command, param1..4, x, y, z, autocontinue. Numbers are written with Python's
-  shortest exact repr, so a round trip is exact (pymavlink's writer keeps 6 decimals:
-  ~0.1 m of latitude, too coarse for a tank). Lines starting with ``#`` are comments. In
-  ArduPilot's files item 0 is home; this project's boat is a generic autopilot and runs
-  item 0 like any other, so a file is taken as it is, with no item dropped or added.
-- ``.plan``: ``mission.items`` of ``SimpleItem`` (``params`` has 7 values, null for NaN);
-  ``plannedHomePosition`` is kept as ``Mission.home``. Complex items (surveys, ...) are
-  refused: they are QGroundControl's own and expand to simple items only inside it.
-  Geofence and rally points are written empty and ignored on reading.
-
-The format is chosen by extension (``.plan``; ``.waypoints``, ``.txt``, ``.mission``,
-``.wpl``), or by content for any other name. Errors are MissionFileError naming the file
-and the line or item.
-"""
+Both hold a list of MAVLink mission items, so a mission read from one can be written to
+the other; numbers round-trip exactly. ``read_mission``/``write_mission`` pick the format
+by extension (or content); errors are MissionFileError naming the file and the line or
+item (docs/planning.md)."""
 
 from __future__ import annotations
 

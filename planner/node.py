@@ -1,34 +1,11 @@
 """`swarm planner`: plan each boat's mission from the fusion's coherent sets, upload it over
 zenoh, and follow it to the goal.
 
-::
-
-    swarm planner --goal 4.0 0.3 --boat 1:coherent --boat 2:unaware --sets-time 150
-
-1. Records the fused particle positions carried by every ``CoherentSets`` message on
-   ``fleet/fusion/sets`` (planner.tracks) until sets for world time ``--sets-time`` or
-   later arrive (``--wait-sets`` seconds at most; then it plans on the latest sets, with a
-   warning, or fails with exit code 1 if there are none).
-2. Queries ``fleet/fusion/query`` for the latest sets: their labels name the coherent set
-   of each tracked particle.
-3. For each ``--boat ID:PLANNER`` (planner "coherent": planner.strategy; "unaware":
-   straight at the goal; "oracle": the energy-optimal path in the true tank flow), in a
-   thread of its own: waits for the boat's presence and telemetry on its MAVLink keys
-   (``fleet/boat/<id>/mavlink/out``), plans from where the boat is, uploads the mission
-   with the ground side of the mission protocol (planner.ground, retries and timeouts),
-   then follows the telemetry (planner.supervisor): MISSION_SET_CURRENT to the escape
-   item when a drift should end, success within ``--radius`` of the goal, failure after
-   ``--deadline`` simulated seconds (the failed boat's mission is then cleared, so it
-   stops).
-4. Publishes each boat's MissionStatus on ``fleet/planner/<id>/status`` when it changes
-   and every second, and exits 0 once every boat's mission has ended, after writing
-   ``--report FILE.json``.
-
-A boat whose presence token goes away is marked "lost": nothing is sent to it until it
-comes back; then the planner plans again from where it is and uploads the new mission,
-and the boat's time and energy keep adding up. SIGINT/SIGTERM end every unfinished
-mission as failed ("planner stopped"), write the report and exit 0.
-"""
+It records the fused tracks, waits for the sets of ``--sets-time``, then per ``--boat
+ID:PLANNER`` (coherent, unaware, oracle), in a thread of its own, plans from the boat's
+telemetry, uploads the mission (planner.ground), follows it (planner.supervisor) and
+publishes its MissionStatus; a boat that leaves is sent nothing until it returns.
+docs/planning.md has the steps."""
 
 from __future__ import annotations
 

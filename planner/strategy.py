@@ -1,47 +1,10 @@
 """The paper's flow-aware strategy: ride a coherent set, then escape to the goal.
 
-Salam, Edwards and Hsieh (RA-L 2022) plan a surface vehicle's mission from the coherent
-sets of the tank: drive to a point well inside a coherent set, switch the motors off and
-drift with it, and escape towards the goal under power once the drift has carried the boat
-close to it. ``plan_coherent`` does this as a pure function from the coherent sets (the
-labels of tracked particles plus their tracks, ``SetTracks``), the boat's state and the goal
-to a list of standard MAVLink mission items:
-
-- the entry waypoint: ``MAV_CMD_NAV_WAYPOINT`` (16) at the reference position of the chosen
-  particle, param2 = ``entry_radius`` (m; any point well inside the set will do, and a
-  boat swept past its waypoint in a strong current never comes back), param1 = 0 (no hold);
-- the drift leg: ``MAV_CMD_NAV_LOITER_TIME`` (19) at the same position, param1 = drift
-  timeout (s), param3 = acceptance radius; the vehicle (robots.mavlink_vehicle.MissionRunner,
-  and ArduPilot / PX4 rovers in spirit) reaches it, then switches the motors off for param1
-  s. The timeout is the predicted drift time x ``drift_margin`` + ``drift_slack``: the
-  model's timing is not the true flow's, so the ground station ends the drift
-  (``EscapeRule``) when the boat's telemetry puts it within ``escape_radius`` of the goal
-  and upstream of it, or within ``outer_radius`` once the drift closes on the goal slower
-  than ``min_closing``, by MISSION_SET_CURRENT to the escape item (swarm.app.navigate.execute
-  simulates that); the timeout is the fallback;
-- the escape: ``MAV_CMD_NAV_WAYPOINT`` (16) at the goal, param2 = the goal radius.
-
-All items are in ``MAV_FRAME_LOCAL_NED`` (1): x = north = tank y, y = east = tank x (m).
-
-How a particle is chosen. Candidates are particles whose reference position is within
-``reach`` of the boat and lies *inside* its set (at least ``interior_fraction`` of its
-neighbours within ``interior_radius`` share its label: the boundary between sets is where
-a noisy model is least trustworthy). Along each candidate's track the drift ends at the
-closest approach to the goal of the first pass within ``escape_radius`` of it (the current,
-not the motors, brings the boat that far; a track that passes close to the goal also
-tolerates the model's error best), provided the escape there makes at least
-``min_headway`` m/s towards the goal in the local flow (estimated by differencing the
-track), and the drive to the entry does too, at the start and at the entry (model flows
-scaled up by ``flow_margin``: the model may be weaker than the truth). The chosen
-candidate minimises an estimate of the effort, speed^2 x the time under power (each leg's
-distance over its ground speed in the model's flow, so legs against the current cost
-more; the drive ends ``entry_radius`` short of the entry, the escape ``goal_radius`` short
-of the goal), plus ``time_cost`` times the mission's duration.
-
-Assumption: the flow is steady (the tank's gyre), so a track computed from the reference
-time applies whenever the boat reaches the entry point. Without any candidate (or when the
-goal is within ``escape_radius``) the mission is a single waypoint at the goal.
-"""
+``plan_coherent`` is a pure function from the coherent sets (``SetTracks``), the boat's
+state and the goal to MAVLink mission items: a waypoint inside a set, a drift leg
+(MAV_CMD_NAV_LOITER_TIME, motors off) and an escape waypoint at the goal; ``EscapeRule``
+says when the ground station should end the drift. docs/planning.md has how a particle
+is chosen and every parameter."""
 
 from __future__ import annotations
 

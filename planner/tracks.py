@@ -1,19 +1,8 @@
 """The particle tracks a planner needs, from the fusion service's published sets. No zenoh.
 
-Each ``CoherentSets`` message on ``fleet/fusion/sets`` carries the fused positions of the
-tracked particles at its world time ``t`` (a NaN row where nobody saw a particle). A
-``TrackBook`` keeps them, one row per message, and turns them, with the labels of the
-fusion's final sets, into the ``planner.strategy.SetTracks`` the coherent strategy plans
-on: the tracks the sets were computed from, as the fusion saw them.
-
-The first message recorded is the reference of the tracks (the fusion publishes its first
-sets after its second snapshot, so that is one world step after the estimator's own
-reference; the flow of the tank is steady, so nothing depends on where the tracks start).
-Particles not seen in it are left out: a track must start somewhere known. Messages with
-a time at or before the latest one recorded (a repeat, or one overtaken in transit) are
-ignored, and so are particles that join later: the set of tracked ids is the fusion's,
-fixed at its reference.
-"""
+A ``TrackBook`` keeps the fused positions each CoherentSets message carries and, with the
+labels of the final sets, gives the ``SetTracks`` the coherent strategy plans on
+(docs/planning.md: which messages and particles it keeps)."""
 
 from __future__ import annotations
 

@@ -1,29 +1,8 @@
 """A differential-drive surface vehicle in a flow: kinematics, energy, waypoint pursuit.
 
-The model of the paper's tank boat (planning notes)::
-
-    x' = u cos(theta) + f_x(x, y, t),   y' = u sin(theta) + f_y(x, y, t),   theta' = omega
-
-with 0 <= u <= max_speed (0.2 m/s) through the water and |omega| <= max_turn_rate. The
-heading theta is counter-clockwise from the +x axis (the tank's long side). With the
-motors off the boat moves with the water (u = omega = 0; the heading is kept: a real hull
-would also turn with half the local vorticity, left out of this model). The tank's walls
-stop the boat: positions are clamped to the flow's bounds along its non-periodic axes.
-
-Energy is accounted in the state, so ``step`` stays pure:
-
-- ``effort``: the integral of |velocity through the water|^2 dt (m^2/s), the literature's
-  control effort E; with a constant command over a step it is exactly u^2 dt;
-- ``drag_work``: the integral of |u|^3 dt (m^3/s^2); times a drag coefficient k it is the
-  work against quadratic drag;
-- ``motor_time``: seconds with the motors on (turning in place counts: both motors run).
-
-``pursue`` is the waypoint-following law: pure pursuit of a carrot a speed-scaled
-lookahead ahead along the leg from the previous waypoint (as PX4's rover), a proportional
-turn toward it, and forward speed scaled by cos(heading error) so a boat pointing the
-wrong way turns first. It ignores the flow: a flow-unaware boat, the baseline that gets
-stuck in the gyre; flow-aware planning is the planner's job (drift legs in the mission).
-"""
+``step`` moves a ``BoatState`` by a ``Command`` in the flow (pure; walls stop the boat)
+and accounts its energy (effort, drag work, motor time); ``pursue`` is the flow-unaware
+waypoint-following law. The equations and the energy terms are in docs/sensors.md."""
 
 from __future__ import annotations
 

@@ -1,24 +1,9 @@
 """`swarm glider`: a drifter carried by the flow, reporting where it is and what it feels.
 
-A glider runs on the world's simulated clock: each WorldTruth gives a time t, and the
-glider advances its own (true) position from the previous truth's t to this one with
-RK4 steps of the flow model (robots.flows.step), then publishes a GliderFix on
-``fleet/glider/<id>/fix``: its position plus Gaussian noise, and the flow velocity at
-its true position plus Gaussian noise. It reads only t and step from the truth, never
-the particles.
-
-The first truth sets the glider's clock: the glider is at ``--start`` at that t. When a
-truth is missed (the subscriber keeps only the newest, so a slow glider skips some), the
-gap is integrated in sub-steps no longer than the shortest step seen so far, so a
-missed message costs no accuracy. A truth not newer than the last is stale and
-skipped; a truth of step 0 after later steps means the world was restarted, and the
-glider starts again from ``--start``.
-
-Like an observer, a glider keeps its last published fixes (``--history`` fixes, at most
-``--history-mb`` MiB) and serves them on ``fleet/glider/<id>/history`` for a fusion
-service that resumes from a checkpoint (swarm.wire.history.HistoryServer; the process
-around both is robots.sensors.serve_sensor).
-"""
+On the world's simulated clock it advances its own true position with the flow model and
+publishes a GliderFix on ``fleet/glider/<id>/fix``: its position and the flow velocity
+there, each with Gaussian noise. ``Glider`` is the zenoh-free sensor; ``serve`` runs it
+with robots.sensors (docs/sensors.md: missed truths, restarts, the history)."""
 
 from __future__ import annotations
 

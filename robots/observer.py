@@ -1,37 +1,10 @@
 """`swarm observer`: an aerial observer that sees the particles inside its field of view.
 
-For every K-th world step the observer looks at the truth's particles inside its field
-of view, a rectangle (xmin, xmax, ymin, ymax) with its edges included; each one is
-detected with probability 1 - P and reported at its true position plus Gaussian noise
-of standard deviation SIGMA per coordinate (noisy positions are not clipped or wrapped:
-that is the sensor's error). It publishes an ObservationBatch on
-``fleet/observer/<id>/observations``.
-
-The field of view can move at a constant velocity in simulated time (the truth's t, so
-a run is reproducible whatever the wall clock does). It BOUNCES off the edges of the
-flow's domain along each axis (a triangle wave of its corner), even along a periodic
-axis: a rectangle wrapped across the seam would be two rectangles, which an
-ObservationBatch's single field_of_view cannot say. A moving field of view needs the
-domain (``--flow`` or ``--domain``) and must start inside it; a still one may be
-anything.
-
-The observer never blocks its session: its truth subscriber puts truths into a small
-queue (swarm.wire.mailbox.PayloadQueue, TRUTH_QUEUE entries) and the main thread decodes and
-observes them in order. A queue, not a slot that keeps only the newest truth: with a slot,
-a truth followed by the next before the main thread got to it was lost, and losing the
-world's step 0 that way (the fusion's first snapshot, its reference) left the observer's
-whole region untracked for the run. A few entries absorb such a hiccup; only an observer
-persistently behind drops truths, the oldest first, counted and logged ("queue_full"), and
-it then runs at most TRUTH_QUEUE world steps late, within the fusion's default window of
-5 reported times, so its batches are still merged rather than dropped as late. Malformed truths are
-counted and logged by reason, never fatal.
-
-History. The observer keeps its last published batches (swarm.wire.history.History: at most
-``--history`` batches and ``--history-mb`` MiB, the oldest dropped first; 0 turns it off)
-and serves them on ``fleet/observer/<id>/history`` (:class:`HistoryServer`): a fusion
-service that resumes from a checkpoint asks for every batch after the checkpoint's world
-time and fuses them before live data, so its sets come out as if it had never stopped.
-"""
+For every K-th world step it reports the truth's particles inside a rectangle, each
+detected with probability 1 - P, at its position plus Gaussian noise, as an
+ObservationBatch on ``fleet/observer/<id>/observations``. The field of view may move,
+bouncing off the domain's edges. ``Observer`` is the zenoh-free sensor; ``serve`` runs it
+with robots.sensors (docs/sensors.md: the queue of truths, the history)."""
 
 from __future__ import annotations
 

@@ -1,20 +1,9 @@
-"""`swarm world`: the simulated reality, and what every simulated sensor needs to read it.
+"""`swarm world`: the simulated reality, published as WorldTruth on ``fleet/world/truth``.
 
-The world advances N particles of a flow model by ``dt`` per tick with one RK4 step
-(robots.flows.step), ``rate`` ticks per wall-clock second, and publishes each state as a
-WorldTruth on ``fleet/world/truth`` for steps 0..K (step 0 holds the initial positions;
-simulated time t = step * dt). Then it idles until SIGINT/SIGTERM and exits 0. Only the
-simulated sensors (observers, gliders) and the evaluation read that key: the fusion
-never sees the truth.
-
-When a tick overruns (a loaded machine, a huge N), the missed ticks are skipped, not
-bunched: the simulated clock then runs slower than ``rate`` but never jumps; every step
-is still published, in order. The truth is published with zenoh's default congestion
-control (drop): a slow subscriber loses truths instead of stalling the world.
-
-The pure part is ``initial_state`` and ``advance`` (no zenoh, deterministic for a seeded
-Generator); the process around it is ``serve``.
-"""
+The pure part is ``initial_state`` and ``advance`` (N particles of a flow model, one RK4
+step per tick; no zenoh, deterministic for a seeded Generator); the process around it is
+``serve``, ``rate`` ticks per second for steps 0..K. Only the simulated sensors and the
+evaluation read the truth; the fusion never does (docs/sensors.md)."""
 
 from __future__ import annotations
 

@@ -1,27 +1,9 @@
-"""Navigation benchmark: each planner's mission flown in the TRUE tank flow.
+"""`swarm navigate`: each planner's mission flown in the TRUE tank flow, over many pairs.
 
-``execute`` is a pure executor: robots.mavlink_vehicle.MissionRunner (the simulated
-autopilot's mission logic) picks the command each tick and robots.boat.step moves the boat
-in the true flow. A run succeeds when the boat comes within ``radius`` of the goal before
-the ``deadline``; it stops early when its mission is complete (the motors are then off).
-
-``benchmark`` draws seeded start/goal pairs across the tank (pair 0 is the planning notes'
-pair against the wall current, (0.5, 0.3) -> (4.0, 0.3)) and a few noisy models of the
-gyre (SingleGyre.perturbed). For each model the coherent sets come from
-estimator.OnlineCoherentSets on the model's particles (3,591 uniform, 150 steps, Gaussian
-sigma 1.25, 3 sets, as the paper); the pairs are shared round robin among the models. The
-coherent planner sees only those sets and tracks; the oracle knows the true flow; the
-unaware boat knows nothing.
-
-``swarm navigate --out FILE.json [--figure FILE.png] [--quick]`` writes
-
-    {"pairs": N, "planners": {name: {"success_rate", "energy_median", "motor_on_s_median",
-     "time_s_median"}}, "coherent_energy_vs_unaware", "coherent_energy_vs_oracle",
-     "settings": {...}, "per_pair": [...]}
-
-medians over each planner's successful runs (null when none); the two ratios are medians
-over the pairs where both planners succeed of coherent energy / other energy.
-"""
+``execute`` is a pure executor (the simulated autopilot's mission logic and the boat
+model); ``benchmark`` draws seeded start/goal pairs and noisy models of the gyre, plans
+with the coherent, unaware and oracle planners and compares success and energy
+(docs/planning.md has the JSON it writes)."""
 
 from __future__ import annotations
 
@@ -40,7 +22,7 @@ from estimator import OnlineCoherentSets
 from planner import baselines, strategy
 from robots import boat, flows
 from robots.boat import BoatState
-from robots.mavlink_vehicle import NAV_LOITER_TIME, MissionRunner, Phase, VehicleConfig
+from robots.mission_runner import NAV_LOITER_TIME, MissionRunner, Phase, RunnerConfig
 from swarm.wire.mavlink import MissionItem
 
 log = logging.getLogger(__name__)
@@ -60,8 +42,8 @@ __all__ = [
 ]
 
 PLANNERS = ("coherent", "unaware", "oracle")
-DEFAULT_VEHICLE = VehicleConfig()
-"""The simulated autopilot's defaults (frozen, so one shared instance is safe)."""
+DEFAULT_RUNNER = RunnerConfig()
+"""How the simulated autopilot runs missions by default (frozen: one shared instance is safe)."""
 WALL_PAIR = ((0.5, 0.3), (4.0, 0.3))
 """The planning notes' pair: along the bottom wall against its current."""
 
@@ -87,7 +69,7 @@ def execute(
     radius: float = 0.2,
     deadline: float = 300.0,
     dt: float = 0.2,
-    config: VehicleConfig = DEFAULT_VEHICLE,
+    config: RunnerConfig = DEFAULT_RUNNER,
     escape: strategy.EscapeRule | None = None,
 ) -> Run:
     """Fly ``mission`` from ``start`` in ``flow`` until the goal, the deadline or its end.

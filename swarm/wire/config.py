@@ -1,21 +1,9 @@
 """Zenoh configuration from command-line flags, in the style of zenoh's own examples.
 
-Every process of the swarm takes the same flags (``-m``, ``-e``, ``-l``, ``-c``,
-``--cfg``), so any of them can be pointed at another router or given a TLS config file
-the same way. Two choices differ from zenoh's defaults, on purpose:
-
-- Multicast scouting is OFF unless ``--multicast-scouting`` (or an explicit ``--cfg``)
-  turns it on, even when a config file enables it: on these machines it finds other
-  people's sessions on the LAN, and our processes always connect to known endpoints.
-- With scouting off, ``scouting/delay`` is 0: otherwise a router's ``open`` waits
-  500 ms (measured) for multicast answers that cannot come.
-
-TLS with mutual authentication (``tls/HOST:PORT`` endpoints) takes three flags, the same
-for a router and a client: ``--tls-ca`` (the CA every peer's certificate must be signed
-by), ``--tls-cert`` and ``--tls-key`` (this process's own certificate, presented when it
-listens and when it connects; its common name is what the router's access control
-matches). ``swarm certs`` makes them.
-"""
+Every process takes the same flags (``-m``, ``-e``, ``-l``, ``-c``, ``--cfg``, the TLS
+files): ``add_zenoh_arguments`` adds them, ``zenoh_config`` turns them into a Config,
+``make_config`` builds one in code. Multicast scouting is off unless asked for, even when
+a config file enables it (docs/presence.md says why)."""
 
 from __future__ import annotations
 

@@ -1,26 +1,9 @@
 """A sensor's bounded history of what it published, so a restarted fusion can catch up.
 
-:class:`History` is the ring and the selection by world time a history query asks for
-(``<key>?after=<t>``: every entry with a later time); :class:`HistoryServer` serves one
-on a queryable (``keys.observer_history_key(id)``, ``keys.glider_history_key(id)``).
-
-The bound. At most ``max_items`` entries and ``max_bytes`` bytes of payload are kept,
-whichever is reached first; the oldest entries go first. An entry larger than
-``max_bytes`` on its own is not kept (it and everything before it count as evicted).
-A history query can only be answered completely for times the ring still covers, so it
-must span the fusion's checkpoint period plus its restart time: with the defaults
-(DEFAULT_ITEMS = 256 entries, DEFAULT_BYTES = 64 MiB) an observer that reports every
-world step at 10 Hz covers 25.6 s as long as its batches are at most 256 KiB (about
-10,000 particles each); larger batches are bounded by the bytes instead (20,000
-particles, 480 KB a batch: 139 entries, 13.9 s). :meth:`History.since` says whether
-its answer is complete (nothing newer than ``after`` was evicted).
-
-Times. Entries are keyed by world time in units of schemas.TIME_QUANTUM, as the fusion's
-assembler groups them: every process
-copies the world's ``t`` from its WorldTruth, so equal times are equal floats. Entries
-are appended in increasing time; an entry whose time is not later than the newest one
-means the world was restarted (step 0 again), and the history starts afresh.
-"""
+:class:`History` is the ring, bounded in entries and bytes, and the selection by world
+time a history query asks for (``<key>?after=<t>``: every entry with a later time);
+:class:`HistoryServer` serves one on a queryable (``keys.observer_history_key(id)``,
+``keys.glider_history_key(id)``). docs/sensors.md has the bounds and what they cover."""
 
 from __future__ import annotations
 

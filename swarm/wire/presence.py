@@ -1,33 +1,10 @@
 """Who is running: one zenoh liveliness token per process, ``fleet/presence/<role>/<id>``.
 
-A token lives as long as its session (or until undeclared). No heartbeats to publish, no
-timeouts in our code; what decides how fast a lost process is noticed is zenoh's
-transport:
-
-- A killed process (SIGKILL, a crash): its TCP link drops and the router undeclares its
-  token at once.
-- A hung process (SIGSTOP, a frozen machine, a cut cable): nothing drops; the router
-  closes its session once it has heard nothing from it for the *hung process's own*
-  lease, ``transport/link/tx/lease`` (zenoh's default 10,000 ms), which each session
-  announces when it connects; keep-alives go out every lease /
-  ``transport/link/tx/keep_alive`` (default 4). So the lease must be set in every
-  process that may hang, not only in the router. When a hung process resumes it
-  reconnects and its token is back (``on_join`` again).
-- A restarted router: clients reconnect by themselves and declare their tokens and
-  subscriptions again; how soon is ``connect/retry`` (zenoh's default: a first retry
-  after 1,000 ms, doubling up to 4,000 ms).
-
-LIVENESS_SETTINGS (a lease of LEASE_MS = 1,000 ms; retries every 250 ms, at most every
-1,000 ms) is what every process needs for a lost robot to be noticed within 2 s. These
-are zenoh configuration keys: pass them as swarm.wire.config.make_config's ``extra`` (or
-``--cfg KEY:VALUE`` on any process's command line). Measured with them on this 2-core
-machine (``pytest -s tests/integration/test_presence_loss.py
-tests/integration/test_router_restart.py``, 7 runs): a SIGKILLed observer left 5-10 ms
-after the kill, a SIGSTOPped one 0.99-1.03 s after the stop, and it was back 4-20 ms
-after SIGCONT; after a router restart the processes were connected again 0.05-0.18 s
-after the new router's ready line, and a client with zenoh's default retry had sets again
-0.84-0.96 s after it.
-"""
+``declare_presence`` declares a process's token, ``live_processes`` lists the live ones,
+``PresenceWatcher`` calls back on joins and leaves. How fast a killed, hung or
+reconnecting process is noticed depends on zenoh's transport settings:
+LIVENESS_SETTINGS (a 1 s lease) gets it within 2 s (docs/presence.md has the reasons and
+the measurements)."""
 
 from __future__ import annotations
 

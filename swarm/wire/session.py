@@ -1,23 +1,9 @@
 """What every process of the swarm does the same way: open a session, stop on a signal.
 
-A node catches its stop signals first, then opens its session, declares what it
-needs, says it is ready, and blocks until a signal; then it closes everything and
-exits 0. A launcher or a test stops a node with a signal and checks that exit code::
-
-    with StopSignal() as stop, open_session(config) as session:
-        token = declare_presence(session, "observer", "o1")
-        log.info("ready")
-        run_until_signal(publish_one, period=0.1, stop=stop)
-
-Catching the signals before the ready line matters: a SIGTERM sent right after that
-line, before the loop starts, would otherwise kill the process with the default
-handler (exit -15; seen in testing).
-
-A session logs when it loses its router and when it is connected to one again
-("zenoh: lost router <zid>", "zenoh: connected to router <zid>"): a client reconnects
-to a restarted router by itself (swarm.wire.presence explains how soon), and these lines say
-when.
-"""
+A node enters ``StopSignal`` first, then opens its session (``open_session``), declares
+what it needs, logs that it is ready and blocks in ``run_until_signal``; then it closes
+everything and exits 0. ``StatusLogger`` is the usual tick: a status line when it changed.
+docs/presence.md explains why the signals come first and what the router log lines mean."""
 
 from __future__ import annotations
 

@@ -1,41 +1,10 @@
 """MAVLink 2 signing: key files, signing what we send, and checking what we receive.
 
-A signed MAVLink 2 frame ends with a 13-byte block: a link id (1 byte), a timestamp
-(6 bytes, little-endian, units of 10 us since 2015-01-01 UTC) and a signature, the first
-6 bytes of SHA-256(secret key + the frame up to and including the timestamp). A receiver
-holding the key accepts a frame when the signature matches and the timestamp is newer
-than what it has seen from that stream, a stream being one (link id, system id,
-component id) of a sender.
-
-Why not pymavlink's own check: it records a stream's timestamp *before* it checks the
-signature, so a single forged frame with a far-future timestamp makes it refuse every
-later genuine frame of that stream (tests/swarm/test_signing.py reproduces it).
-``Verifier`` checks the signature first and only then lets the timestamp count. It also
-keeps a small replay window per stream (the newest ``window`` timestamps accepted), so a
-frame that arrives late but was never seen is still accepted, while a copy of a frame
-already seen, or one older than the window, is refused as replayed. A stream it has not
-seen yet must not be older than ``max_age`` seconds by the local clock (the MAVLink
-rule that stops a recorded session being played back after a restart).
-
-``sign_outgoing(mav, key)`` makes a pymavlink ``MAVLink`` object sign every frame it
-sends, with a timestamp that never falls behind the wall clock (pymavlink alone adds 1
-per frame, so a long-running sender drifts into the past and a receiver that restarts
-would take its frames for a stale stream). It also takes pymavlink's own check out of
-the way on that object (no state, no log line per frame): every frame it parses is
-passed up, and a ``Verifier`` decides.
-
-Key files (``swarm signing new FILE`` writes one, mode 0600)::
-
-    # MAVLink 2 signing key. Keep this file private.
-    passphrase: 2Xo5Qk...
-
-``passphrase: TEXT`` means the key SHA-256(TEXT), which is what MAVProxy's ``signing key
-TEXT`` (and ``~/.mavproxy/signing.keys``) and Mission Planner derive from a passphrase,
-so a third-party ground station can share it; TEXT is 8 or more printable ASCII
-characters without spaces. ``key: HEX`` gives the 32 bytes directly (64 hex digits).
-Blank lines and ``#`` comments are ignored; exactly one key line is allowed. An all-zero
-key (which MAVLink uses to mean "signing off") is refused.
-"""
+``load_key``/``write_key_file`` read and write key files (``passphrase: TEXT``, as
+MAVProxy and Mission Planner derive a key, or ``key: HEX``); ``sign_outgoing`` makes a
+pymavlink ``MAVLink`` object sign every frame with a timestamp that never falls behind the
+clock; ``Verifier`` accepts only frames signed with the key, checking the signature before
+the timestamp (pymavlink's own check does not) and refusing replays. docs/signing.md."""
 
 from __future__ import annotations
 
