@@ -323,13 +323,14 @@ def presence_from_key(key: object) -> tuple[str, str]:
     return ids["role"], ids["id"]
 
 
-def key_table_markdown() -> str:
-    """The README's table of keys, made from CHANNELS so it cannot drift from the code."""
+def key_table_markdown(channels: tuple[Channel, ...] = CHANNELS) -> str:
+    """The README's table of keys, made from the channels so it cannot drift from the code
+    (swarm.wire.roles.channels() adds those of a sensor role declared there)."""
     rows = [
         "| Key | What | Published by | Subscribed by | Schema |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for channel in CHANNELS:
+    for channel in channels:
         key = channel.pattern.replace("{", "<").replace("}", ">")
         rows.append(
             f"| `{key}` | {channel.what} | {channel.publishers} | {channel.subscribers} "
@@ -337,5 +338,3 @@ def key_table_markdown() -> str:
         )
     return "\n".join(rows) + "\n"
 
-
-KEY_TABLE = key_table_markdown()

@@ -27,6 +27,30 @@ class Source:
     message: type[schemas.ObservationBatch] | type[schemas.GliderFix]
     sender: str  # the field of ``message`` that holds the sensor's id
 
+    @classmethod
+    def of(
+        cls,
+        role: str,
+        suffix: str,
+        message: type[schemas.ObservationBatch] | type[schemas.GliderFix],
+        what: str,
+    ) -> Source:
+        """A new sensor role's source: ``message``s on ``fleet/<role>/<id>/<suffix>`` and its
+        history on ``fleet/<role>/<id>/history`` (the built-in roles' keys have this shape)."""
+        schema = f"`{message.__name__}`"
+        channel = keys.Channel(
+            f"{role} {suffix}", f"{keys.ROOT}/{role}/{{id}}/{suffix}", what,
+            f"{role} `<id>`", "fusion service", schema,
+        )  # fmt: skip
+        history = keys.Channel(
+            f"{role} history", f"{keys.ROOT}/{role}/{{id}}/history",
+            f"queryable: {role} `<id>`'s recent messages (bounded), for a restarted fusion",
+            f"{role} `<id>` (queryable)", "fusion service (`get`, on resuming from a checkpoint)",
+            f"`?after=<t>` -> {schema} replies",
+        )  # fmt: skip
+        sender = "observer" if message is schemas.ObservationBatch else "glider"
+        return cls(channel, history, message, sender)
+
 
 @dataclass(frozen=True)
 class Role:
@@ -137,3 +161,22 @@ def source_roles() -> tuple[str, ...]:
 def command_roles() -> Iterator[Role]:
     """The roles that a ``swarm`` command runs, in table order."""
     return (r for r in ROLES.values() if r.command is not None)
+
+
+def channels() -> tuple[keys.Channel, ...]:
+    """Every key layout of the swarm: swarm.wire.keys.CHANNELS, then the channels of sensor
+    roles declared with ``Source.of`` (those not in keys already)."""
+    known = {c.pattern for c in keys.CHANNELS}
+    extra = []
+    for role in sources():
+        assert role.source is not None
+        for channel in (role.source.channel, role.source.history):
+            if channel.pattern not in known:
+                known.add(channel.pattern)
+                extra.append(channel)
+    return (*keys.CHANNELS, *extra)
+
+
+def key_table_markdown() -> str:
+    """The README's table of keys (every channel, with the sensor roles' own)."""
+    return keys.key_table_markdown(channels())

@@ -1,5 +1,6 @@
 import pytest
 import zenoh
+from support import REPO_ROOT
 
 from swarm.wire import keys
 from swarm.wire.keys import KeyExprError
@@ -115,9 +116,11 @@ def test_channel_key_needs_exactly_its_ids():
         keys.OBSERVATIONS.wildcard(role="x")
 
 
-def test_every_channel_is_a_valid_zenoh_key_and_in_the_table():
-    table = keys.key_table_markdown()
-    assert table == keys.KEY_TABLE
+def test_every_channel_is_a_valid_zenoh_key_and_in_the_readme_table():
+    from swarm.wire import roles
+
+    table = roles.key_table_markdown()
+    assert table in (REPO_ROOT / "README.md").read_text(), "README's key table is stale"
     lines = table.strip().splitlines()
     assert lines[0].startswith("| Key | What | Published by | Subscribed by | Schema |")
     assert len(lines) == 2 + len(keys.CHANNELS)
