@@ -108,7 +108,7 @@ class TlsPaths:
     key: Path
 
     def args(self) -> tuple[str, ...]:
-        """The zenoh flags of swarm/config.py: ``--tls-ca A --tls-cert B --tls-key C``."""
+        """The zenoh flags of swarm.wire.config: ``--tls-ca A --tls-cert B --tls-key C``."""
         return ("--tls-ca", str(self.ca), "--tls-cert", str(self.cert), "--tls-key", str(self.key))
 
 

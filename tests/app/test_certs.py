@@ -321,7 +321,7 @@ def test_anyone_of_the_ca_may_read_and_receive(acl):
 
 
 # --------------------------------------------------------------------------------------
-# TLS flags (swarm/config.py)
+# TLS flags (swarm/wire/config.py)
 
 
 def get(conf, key):
@@ -364,7 +364,7 @@ def test_tls_files_are_checked(cert_dir, tmp_path):
 
 
 # --------------------------------------------------------------------------------------
-# Secure scenarios (swarm/scenario.py)
+# Secure scenarios (swarm/app/scenario)
 
 SECURE_BASE = {
     "scenario": {"name": "s", "router": "tls/localhost:7999", "zenoh_args": ["--no-shm"]},
