@@ -4,59 +4,23 @@ Each operation is a small state machine (``Upload``, ``Download``, ``Clear``,
 ``SetCurrent``) with ``start(now)``, ``handle(msg, now)`` and ``poll(now)``, each returning
 the messages to send; it ends with ``result`` or ``error`` set. They touch no transport, so
 they can be tested against ``robots.mavlink_vehicle.MavlinkVehicle`` in memory.
-``GroundStation`` drives them over a ``Link``: ``MavutilLink`` for any pymavlink URL
-(``udpin:127.0.0.1:14550``, ``udpout:...``, ``tcp:...``, a serial device) or ``ZenohLink``
-for a boat's ``fleet/boat/<id>/mavlink/in|out`` keys.
-
-Timeouts and retries: whatever was last sent (MISSION_COUNT, the last item, a request,
-MISSION_CLEAR_ALL, MISSION_SET_CURRENT) is sent again when nothing answers within
-``timeout`` seconds, up to ``retries`` more times; then the operation fails with
-MissionTimeout, whose message names what it waited for and from whom. A vehicle's error
-ACK fails it with MissionRejected (the MAV_MISSION_RESULT name). Progress (the answer
-that moves the exchange on) resets the retry count.
-
-Each step (MISSION_COUNT -> request 0, item k -> request k+1, the last item -> ACK;
-MISSION_REQUEST_LIST -> MISSION_COUNT, request k -> item k) gets ``retries + 1`` tries: a
-repeated request (the item got lost) is answered at once but does not start a new
-budget, so an upload or download of n items ends, done or failed, within
-(n + 1) * (retries + 1) * timeout seconds. A failed upload sends MISSION_ACK
-MAV_MISSION_OPERATION_CANCELLED so the vehicle drops the partial mission at once; the
-vehicle keeps its old mission until the new one is complete in any case. The defaults
-(1 s, 15 retries) finish 16-item transfers at 30% loss each way (tests/planner/
-test_lossy_link.py; ``LossyLink`` is the test transport).
-
-Signing: ``MavutilLink`` and ``ZenohLink`` take a ``signing_key`` (swarm.wire.signing): they
-sign all they send and drop (and count in ``rejections``) every frame not signed with
-that key, so a forged ACK or request is never obeyed. Timeouts then say what was refused.
-
-The ground station sends its own HEARTBEAT (MAV_TYPE_GCS) once a second while it waits:
-a vehicle listening on ``udpin`` learns the ground station's address only when it speaks.
+``GroundStation`` drives them over a planner.links ``Link``, with timeouts, retries and its
+own HEARTBEAT. The protocol, the retry budget and signing: docs/ground.md.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import queue
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
 
-import numpy as np
-
-from swarm.wire.links import Codec, connect
+from planner.links import Link
 from swarm.wire.mavlink import Message, MissionItem, enum_name, mavlink, renumber
-from swarm.wire.signing import SigningKey, Verifier
-
-if TYPE_CHECKING:
-    import zenoh
 
 log = logging.getLogger(__name__)
 
-GCS_SYSTEM = 255
-GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 
 DEFAULT_TIMEOUT = 1.0
@@ -378,182 +342,6 @@ class SetCurrent(Operation):
             if text.startswith(f"set current {self.seq}:"):
                 return self._fail(MissionRejected(f"set current: {text}", -1))
         return []
-
-
-# --------------------------------------------------------------------------------------
-# Links.
-
-
-class Link(Protocol):
-    """Where messages go and come from.
-
-    ``receive`` may return None before ``timeout`` (the caller asks again). A link may
-    also have ``rejections``, a mapping of reason -> count of frames it refused (signing).
-    """
-
-    def send(self, msg: Message) -> None: ...
-
-    def receive(self, timeout: float) -> Message | None: ...
-
-    def close(self) -> None: ...
-
-
-def _verifier(signing_key: SigningKey | None) -> Verifier | None:
-    return None if signing_key is None else Verifier(signing_key, logger=log)
-
-
-class MavutilLink:
-    """A pymavlink connection URL as a Link, speaking as ``system``/``component``.
-
-    With a ``signing_key`` it signs what it sends and passes up only frames signed with
-    that key (the others are counted in ``rejections``).
-    """
-
-    def __init__(
-        self,
-        url: str,
-        system: int = GCS_SYSTEM,
-        component: int = GCS_COMPONENT,
-        *,
-        signing_key: SigningKey | None = None,
-    ):
-        self.url = url
-        self.verifier = _verifier(signing_key)
-        try:
-            self.connection = connect(url, system, component, signing_key=signing_key)
-        except Exception as exc:  # OSError, ValueError, serial errors: all mean "cannot open"
-            raise MissionError(f"cannot open MAVLink link {url!r}: {exc}") from None
-
-    @property
-    def rejections(self) -> dict[str, int]:
-        return {} if self.verifier is None else dict(self.verifier.rejected)
-
-    def send(self, msg: Message) -> None:
-        self.connection.mav.send(msg)
-
-    def receive(self, timeout: float) -> Message | None:
-        msg = self.connection.recv_msg()
-        if msg is None and timeout > 0:
-            self.connection.select(timeout)
-            msg = self.connection.recv_msg()
-        if msg is None or msg.get_type() == "BAD_DATA":
-            return None
-        if self.verifier is not None and self.verifier.check(msg) is not None:
-            return None
-        return msg
-
-    def close(self) -> None:
-        self.connection.close()
-
-
-class ZenohLink:
-    """A boat's MAVLink keys on zenoh as a Link: publishes on ``fleet/boat/<id>/mavlink/in``,
-    hears ``.../out``. Frames are raw MAVLink 2 bytes, one or more per sample.
-
-    With a ``signing_key`` (that boat's) it signs what it sends and passes up only frames
-    signed with that key (the others are counted in ``rejections``).
-    """
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        boat_id: str,
-        system: int = GCS_SYSTEM,
-        component: int = GCS_COMPONENT,
-        *,
-        signing_key: SigningKey | None = None,
-    ):
-        from swarm.wire import keys
-
-        self.codec = Codec(system, component, signing_key=signing_key)
-        self._decoder = Codec(system, component)
-        self.verifier = _verifier(signing_key)
-        self._inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        self._pending: list[Message] = []
-        self._lock = threading.Lock()
-        self._publisher = session.declare_publisher(keys.boat_mavlink_in_key(boat_id))
-        self._subscriber = session.declare_subscriber(
-            keys.boat_mavlink_out_key(boat_id), self._on_sample
-        )
-
-    @property
-    def rejections(self) -> dict[str, int]:
-        return {} if self.verifier is None else dict(self.verifier.rejected)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._inbox.put(sample.payload.to_bytes())  # decoding happens off the callback
-
-    def send(self, msg: Message) -> None:
-        with self._lock:
-            data = self.codec.encode(msg)
-        self._publisher.put(data)
-
-    def receive(self, timeout: float) -> Message | None:
-        deadline = time.monotonic() + max(timeout, 0.0)
-        while not self._pending:
-            try:
-                data = self._inbox.get(timeout=max(deadline - time.monotonic(), 0.0))
-            except queue.Empty:
-                return None
-            messages = self._decoder.decode_sample(data)
-            if self.verifier is not None:
-                messages = [m for m in messages if self.verifier.check(m) is None]
-            self._pending.extend(messages)
-        return self._pending.pop(0)
-
-    def close(self) -> None:
-        for entity in (self._subscriber, self._publisher):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # the session may be closed already
-                log.debug("zenoh link undeclare: %s", exc)
-
-
-class LossyLink:
-    """A test transport: ``link`` with messages dropped at random, to rehearse lossy radio
-    links. Each message sent is dropped with probability ``send_loss``, each one
-    received with ``receive_loss``, drawn from ``rng`` (a seeded numpy Generator);
-    ``dropped_sent`` and ``dropped_received`` count them."""
-
-    def __init__(
-        self,
-        link: Link,
-        rng: np.random.Generator,
-        *,
-        send_loss: float = 0.0,
-        receive_loss: float = 0.0,
-    ):
-        for name, value in (("send_loss", send_loss), ("receive_loss", receive_loss)):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be a probability in [0, 1], got {value}")
-        self.link, self.rng = link, rng
-        self.send_loss, self.receive_loss = send_loss, receive_loss
-        self.dropped_sent = self.dropped_received = 0
-        self.sent = self.received = 0
-
-    @property
-    def rejections(self) -> dict[str, int]:
-        return dict(getattr(self.link, "rejections", {}))
-
-    def send(self, msg: Message) -> None:
-        if self.rng.random() < self.send_loss:
-            self.dropped_sent += 1
-            return
-        self.sent += 1
-        self.link.send(msg)
-
-    def receive(self, timeout: float) -> Message | None:
-        msg = self.link.receive(timeout)
-        if msg is None:
-            return None
-        if self.rng.random() < self.receive_loss:
-            self.dropped_received += 1
-            return None
-        self.received += 1
-        return msg
-
-    def close(self) -> None:
-        self.link.close()
 
 
 # --------------------------------------------------------------------------------------

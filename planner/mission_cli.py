@@ -12,7 +12,7 @@ import logging
 import time
 from contextlib import ExitStack
 
-from planner import ground
+from planner import ground, links
 from planner.mission_files import Mission, MissionFileError, read_mission, write_mission
 from swarm.wire.signing import SigningKey, SigningKeyError, load_key
 
@@ -58,8 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     common.add_argument(
         "--source-system",
         type=int,
-        default=ground.GCS_SYSTEM,
-        help=f"this ground station's system id (default {ground.GCS_SYSTEM})",
+        default=links.GCS_SYSTEM,
+        help=f"this ground station's system id (default {links.GCS_SYSTEM})",
     )
     add_zenoh_arguments(common)
     url_help = "pymavlink URL (udpin:127.0.0.1:14550, udpout:..., tcp:...) or zenoh:BOAT_ID"
@@ -83,7 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _open_link(
     args: argparse.Namespace, stack: ExitStack, signing_key: SigningKey | None
-) -> ground.Link:
+) -> links.Link:
     if args.url.startswith(ZENOH_SCHEME):
         from swarm.wire import keys
         from swarm.wire.config import zenoh_config
@@ -91,11 +91,11 @@ def _open_link(
 
         boat_id = keys.validate_id(args.url[len(ZENOH_SCHEME) :], "boat id")
         session = stack.enter_context(open_session(zenoh_config(args)))
-        link: ground.Link = ground.ZenohLink(
+        link: links.Link = links.ZenohLink(
             session, boat_id, args.source_system, signing_key=signing_key
         )
     else:
-        link = ground.MavutilLink(args.url, args.source_system, signing_key=signing_key)
+        link = links.MavutilLink(args.url, args.source_system, signing_key=signing_key)
     stack.callback(link.close)
     return link
 
@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 station.set_current(args.seq)
                 log.info("system %d now runs item %d", vehicle.system, args.seq)
-    except ground.MissionError as exc:
+    except (ground.MissionError, links.LinkError) as exc:
         log.error("%s", exc)
         return 1
     except (MissionFileError, ConfigError, KeyExprError, ValueError) as exc:

@@ -24,13 +24,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 from planner import baselines, strategy
-from planner.ground import (
-    DEFAULT_RETRIES,
-    DEFAULT_TIMEOUT,
-    GroundStation,
-    MissionError,
-    ZenohLink,
-)
+from planner.ground import DEFAULT_RETRIES, DEFAULT_TIMEOUT, GroundStation, MissionError
+from planner.links import ZenohLink
 from planner.supervisor import MissionSupervisor, Telemetry, TelemetryReader
 from planner.tracks import TrackBook
 from robots import flows

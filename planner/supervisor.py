@@ -1,20 +1,10 @@
 """Following one boat's mission from its MAVLink telemetry: the planner's pure core.
 
-``TelemetryReader`` folds a boat's messages into its latest ``Telemetry``: position and
-ground velocity from LOCAL_POSITION_NED (x north = tank y, y east = tank x), heading from
-GLOBAL_POSITION_INT, the mission's progress from MISSION_CURRENT and MISSION_ITEM_REACHED,
-and the boat's own energy accounting from the NAMED_VALUE_FLOAT group that follows each
-position report (``effort``, ``motor_s``, then ``sim_t``, its simulated clock: the group
-is complete when ``sim_t`` arrives, and only then is a new Telemetry returned).
-
-``MissionSupervisor`` judges the mission as it is flown, the way swarm.app.navigate.execute
-does in simulation: the boat has *reached* the goal once it is within ``radius`` of it,
-has *failed* once ``deadline`` simulated seconds pass first (or its mission completes
-away from the goal), and while it drifts in a MAV_CMD_NAV_LOITER_TIME item with an item
-after it, the strategy's ``EscapeRule`` says when to jump to that next item (the planner
-then sends MISSION_SET_CURRENT). Times, effort and motor-on time count from the first
-telemetry after the mission was uploaded. A boat that restarts (its clock or counters go
-back) keeps its totals: what it had spent is carried over.
+``TelemetryReader`` folds a boat's messages (positions, mission progress and its energy
+accounting) into its latest ``Telemetry``. ``MissionSupervisor`` judges the mission as it
+is flown, the way swarm.app.navigate.execute does in simulation: reached, failed, or time
+to end a drift (the planner then sends MISSION_SET_CURRENT). Which message feeds what, and
+the rules: docs/ground.md.
 """
 
 from __future__ import annotations
@@ -65,7 +55,7 @@ class Telemetry:
 
 
 class TelemetryReader:
-    """Folds one boat's MAVLink messages into Telemetry (see the module docstring)."""
+    """Folds one boat's MAVLink messages into Telemetry (docs/ground.md)."""
 
     def __init__(self, system: int | None = None):
         self.system = system
@@ -118,7 +108,7 @@ class TelemetryReader:
 
 
 class MissionSupervisor:
-    """Judges one boat's mission from its telemetry (see the module docstring)."""
+    """Judges one boat's mission from its telemetry (docs/ground.md)."""
 
     def __init__(
         self,

@@ -4,25 +4,13 @@
 
     swarm boat --id 1 --mavlink udpout:127.0.0.1:14550
 
-runs boat 1 in the tank (robots.flows.SingleGyre, 4.5 m x 3 m) and serves its MAVLink on
-that pymavlink URL (``udpout:HOST:PORT`` sends to a ground station listening there;
-``udpin:HOST:PORT`` listens and answers whoever spoke; ``tcp:...``, serial devices, ...;
-``--mavlink`` repeats). It also tries a zenoh router (the standard ``-e/-c/--cfg`` flags,
-client mode, ``tcp/127.0.0.1:7447`` by default): when one answers, the same MAVLink frames
-travel on ``fleet/boat/<id>/mavlink/in`` (to the boat) and ``.../out`` (from it) and the
-boat declares its presence; when none does, it logs so and goes on without zenoh
-(``--no-zenoh`` does not try). It tries once, at start: start the router first.
-
-Each tick (``--dt`` simulated seconds, ``--time-scale`` of them per wall second) the
-autopilot (robots.mavlink_vehicle) turns its mission into a motor command and the boat
-moves (robots.boat.step); between ticks the process waits on its links (select), so a
-mission transfer does not wait for the tick. Replies go back on the link their request
-came from; telemetry goes on every link. Each position report is followed by the
-boat's energy accounting as NAMED_VALUE_FLOAT ``effort`` (m^2/s), ``motor_s`` and
-``sim_t`` (its simulated clock, s; last of the group). Bad input (corrupt frames, wrong sequence, a
-vanished ground station) is counted and logged, never fatal. SIGINT/SIGTERM: exit 0.
-
-The pure parts are ``tick`` and the modules it calls; ``serve`` is the thin process.
+runs boat 1 in the tank (robots.flows.SingleGyre) and serves its MAVLink on that pymavlink
+URL (``--mavlink`` repeats) and, when a zenoh router answers at start, on
+``fleet/boat/<id>/mavlink/in|out``. Each tick the autopilot (robots.mavlink_vehicle) turns
+its mission into a motor command and the boat moves (robots.boat.step); each position
+report is followed by the boat's energy accounting. The pure parts are ``tick`` and the
+modules it calls; ``serve`` is the thin process. Links, timing, telemetry and bad input:
+docs/vehicle.md.
 """
 
 from __future__ import annotations
@@ -41,7 +29,8 @@ from typing import TYPE_CHECKING
 from robots import boat
 from robots.boat import BoatLimits, BoatState
 from robots.flows import FLOW_NAMES, Flow, make_flow
-from robots.mavlink_vehicle import GeoOrigin, MavlinkVehicle, Outbound, VehicleConfig
+from robots.mavlink_vehicle import MavlinkVehicle, Outbound, VehicleConfig
+from robots.mission_runner import GeoOrigin
 from swarm.wire import keys
 from swarm.wire.links import Codec, connect
 from swarm.wire.mavlink import Message, default_system_id, mavlink

@@ -2,134 +2,31 @@
 
 Nothing here touches a socket or zenoh: ``MavlinkVehicle.handle(msg, now, link)`` takes one
 decoded pymavlink message and returns what to send back, ``poll(now)`` runs the protocol's
-timers, and ``update(now, state)`` runs the mission on the boat's state and returns the
-motor command plus the periodic telemetry. The process (robots.boat_node) only moves bytes.
-Each reply is an ``Outbound(message, link)``: ``link`` is the opaque name of the link the
-request came in on (replies go back there), None for telemetry sent on every link.
-
-The mission protocol (vehicle side, https://mavlink.io/en/services/mission.html):
-
-- Upload: MISSION_COUNT -> MISSION_REQUEST_INT for each seq -> MISSION_ITEM_INT (or the
-  older MISSION_ITEM) -> MISSION_ACK. An item not answered within ``item_timeout`` is
-  requested again, up to ``max_retries`` times, then the upload is cancelled
-  (MAV_MISSION_OPERATION_CANCELLED); so is one that heard no item for
-  (``max_retries`` + 1) x ``item_timeout`` s. The defaults (1 s, 15) wait as long as the
-  ground side's (planner.ground: 1 s, 15 re-sends), so on a lossy link the vehicle does
-  not give up an upload the ground station would still have finished. Items come in
-  order: an item with another seq than the one requested is refused (not stored) and the
-  requested one asked for again. The new mission replaces the old one only once complete
-  and valid: a cancelled, timed-out or refused upload leaves the old mission running,
-  never a half-written one. If the final ACK is lost and the ground station sends the
-  last item again (within ``ack_memory``), the ACK is sent again. A second
-  ground station's MISSION_COUNT during an upload is denied (MAV_MISSION_DENIED); the same
-  one's restarts the upload. MISSION_COUNT 0 clears the mission.
-- Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_REQUEST_INT (or
-  MISSION_REQUEST) -> MISSION_ITEM_INT (or MISSION_ITEM), from a snapshot taken at the list
-  request. No final ACK is awaited (MAVProxy sends none); a request out of range gets
-  MISSION_ACK MAV_MISSION_INVALID_SEQUENCE.
-- MISSION_CLEAR_ALL -> MISSION_ACK; MISSION_SET_CURRENT -> MISSION_CURRENT (an invalid seq
-  gets a STATUSTEXT and the unchanged MISSION_CURRENT); COMMAND_LONG
-  MAV_CMD_DO_SET_MISSION_CURRENT and MAV_CMD_MISSION_START -> COMMAND_ACK (other commands:
-  MAV_RESULT_UNSUPPORTED). Only the mission type MISSION is kept: fence and rally uploads are
-  refused (MAV_MISSION_UNSUPPORTED), their downloads are empty.
-- Signing: with ``VehicleConfig.signing_key`` only MAVLink 2 frames signed with that key
-  are obeyed; unsigned, wrongly signed, replayed and stale frames are counted in
-  ``rejections`` by reason and ignored (swarm.wire.signing.Verifier, which checks the
-  signature before the timestamp). The process signs what the vehicle sends.
-- Telemetry: HEARTBEAT at 1 Hz (MAV_TYPE_SURFACE_BOAT, MAV_AUTOPILOT_GENERIC, component
-  1), HOME_POSITION with it, MISSION_CURRENT at 1 Hz and on every change,
-  MISSION_ITEM_REACHED, LOCAL_POSITION_NED and GLOBAL_POSITION_INT at 4 Hz.
-
-Coordinates. The tank's x runs east and y north, from a geodetic origin (``GeoOrigin``,
-flat-earth: ample over a few km) at the tank's (0, 0) corner; local NED is then x = north
-= tank y, y = east = tank x. Mission items in the global frames (0, 3, 5, 6, 10, 11:
-lat/lon) and MAV_FRAME_LOCAL_NED (1: metres, x 1e4 in MISSION_ITEM_INT) are accepted;
-DO_ commands may use MAV_FRAME_MISSION (2).
-
-What the boat does with each item (``MissionRunner``; a "drift" is motors off):
-
-- MAV_CMD_NAV_WAYPOINT (16): drive to x/y until within param2 m (0: the configured
-  acceptance radius, 0.15 m), then keep steering at it for param1 s (hold).
-- MAV_CMD_NAV_LOITER_TIME (19): drive to x/y (within param3 m when > 0, else the acceptance
-  radius), then DRIFT with the motors off for param1 s. This is how a mission expresses the
-  planner's drift legs; latitude and longitude both 0 in a global frame mean "drift from
-  where you are" (ArduPilot's convention for "here").
-- MAV_CMD_NAV_LOITER_UNLIM (17): drive there, then drift for ever (the mission stays there).
-- MAV_CMD_DO_CHANGE_SPEED (178): param2 m/s becomes the cruise speed (-1 or 0: back to the
-  default); no motion.
-- Anything else is stored, downloaded and skipped when run (logged once per item).
-  An item with autocontinue 0 is held (waypoint) or drifted (loiter) until MISSION_SET_CURRENT.
-After the last item the motors are off and MISSION_CURRENT says MISSION_STATE_COMPLETE.
+timers, and ``update(now, state)`` runs the mission (robots.mission_runner) on the boat's
+state and returns the motor command plus the periodic telemetry. The process
+(robots.boat_node) only moves bytes. Each reply is an ``Outbound(message, link)``: ``link``
+is the opaque name of the link the request came in on (replies go back there), None for
+telemetry sent on every link. The protocol, signing and telemetry: docs/vehicle.md.
 """
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from robots import boat
-from robots.boat import BoatLimits, BoatState, Command, Pursuit
-from swarm.wire.mavlink import (
-    GLOBAL_FRAMES,
-    LOCAL_FRAMES,
-    MISSION_FRAME,
-    Message,
-    MissionItem,
-    enum_name,
-    mavlink,
-)
+from robots.boat import BoatState, Command
+from robots.mission_runner import MissionRunner, Phase, RunnerConfig, check_item
+from swarm.wire.mavlink import Message, MissionItem, enum_name, mavlink
 from swarm.wire.rejects import RejectCounter
 from swarm.wire.signing import SigningKey, Verifier
 
 log = logging.getLogger(__name__)
 
-EARTH_RADIUS = 6_378_137.0
-"""WGS84 equatorial radius (m), for the flat-earth map around the origin."""
-
-DEFAULT_ORIGIN = (39.9522, -75.1932)
-"""Where the tank is drawn when no origin is configured (Philadelphia; any point will do)."""
-
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 ALL_TYPES = mavlink.MAV_MISSION_TYPE_ALL
-
-NAV_WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
-NAV_LOITER_UNLIM = mavlink.MAV_CMD_NAV_LOITER_UNLIM
-NAV_LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_TIME
-DO_CHANGE_SPEED = mavlink.MAV_CMD_DO_CHANGE_SPEED
-POSITION_COMMANDS = frozenset({NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TIME})
-
-
-@dataclass(frozen=True)
-class GeoOrigin:
-    """The geodetic point (degrees, metres) of the tank's (0, 0) corner."""
-
-    lat: float = DEFAULT_ORIGIN[0]
-    lon: float = DEFAULT_ORIGIN[1]
-    alt: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.lat) and -89.0 <= self.lat <= 89.0):
-            raise ValueError(f"origin latitude must be within [-89, 89] degrees, got {self.lat}")
-        if not (math.isfinite(self.lon) and -180.0 <= self.lon <= 180.0):
-            raise ValueError(f"origin longitude must be within [-180, 180] degrees, got {self.lon}")
-        if not math.isfinite(self.alt):
-            raise ValueError(f"origin altitude must be finite, got {self.alt}")
-
-    def to_global(self, east: float, north: float) -> tuple[float, float]:
-        """(lat, lon) in degrees of a point ``east``, ``north`` metres from the origin."""
-        lat = self.lat + math.degrees(north / EARTH_RADIUS)
-        lon = self.lon + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(self.lat))))
-        return lat, lon
-
-    def to_local(self, lat: float, lon: float) -> tuple[float, float]:
-        """(east, north) in metres from the origin of a point at ``lat``, ``lon`` degrees."""
-        north = math.radians(lat - self.lat) * EARTH_RADIUS
-        east = math.radians(lon - self.lon) * EARTH_RADIUS * math.cos(math.radians(self.lat))
-        return east, north
 
 
 @dataclass(frozen=True)
@@ -140,17 +37,12 @@ class Outbound:
     link: Hashable | None = None
 
 
-@dataclass(frozen=True)
-class VehicleConfig:
-    """Identity, geometry and protocol timing of the vehicle."""
+@dataclass(frozen=True, kw_only=True)
+class VehicleConfig(RunnerConfig):
+    """Identity and protocol timing of the vehicle, and how it runs its missions."""
 
     system_id: int = 1
     component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1
-    origin: GeoOrigin = field(default_factory=GeoOrigin)
-    acceptance_radius: float = boat.ACCEPTANCE_RADIUS
-    cruise_speed: float = boat.MAX_SPEED
-    limits: BoatLimits = field(default_factory=BoatLimits)
-    gains: Pursuit = field(default_factory=Pursuit)
     item_timeout: float = 1.0
     """Seconds before an upload item is requested again."""
     max_retries: int = 15
@@ -167,24 +59,22 @@ class VehicleConfig:
     """With a key, only MAVLink 2 frames signed with it are obeyed (swarm.wire.signing);
     None (the default) accepts every frame, as before."""
 
+    POSITIVE_FIELDS: ClassVar[tuple[str, ...]] = (
+        *RunnerConfig.POSITIVE_FIELDS,
+        "item_timeout",
+        "heartbeat_period",
+        "mission_current_period",
+        "position_period",
+        "ack_memory",
+        "download_memory",
+    )
+
     def __post_init__(self) -> None:
         for name in ("system_id", "component_id"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
                 raise ValueError(f"{name} must be an integer in [1, 255], got {value!r}")
-        for name in (
-            "acceptance_radius",
-            "cruise_speed",
-            "item_timeout",
-            "heartbeat_period",
-            "mission_current_period",
-            "position_period",
-            "ack_memory",
-            "download_memory",
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        super().__post_init__()
         if not isinstance(self.max_retries, int) or self.max_retries < 0:
             raise ValueError(f"max_retries must be a non-negative integer, got {self.max_retries}")
         if not isinstance(self.max_items, int) or not 1 <= self.max_items <= 65535:
@@ -193,187 +83,10 @@ class VehicleConfig:
             raise TypeError(f"signing_key must be a SigningKey, got {self.signing_key!r}")
 
 
-# --------------------------------------------------------------------------------------
-# Running a mission.
-
-
-class Phase(enum.Enum):
-    EMPTY = "no mission"
-    GOING = "going"
-    HOLDING = "holding"
-    DRIFTING = "drifting"
-    COMPLETE = "complete"
-
-
-def item_target(item: MissionItem, origin: GeoOrigin) -> tuple[float, float] | None:
-    """The tank position (x east, y north) an item points at; None for "here" / no position."""
-    if item.frame in GLOBAL_FRAMES:
-        if item.x == 0.0 and item.y == 0.0:
-            return None
-        return origin.to_local(item.x, item.y)
-    if item.frame in LOCAL_FRAMES:
-        return (item.y, item.x)  # NED: x north, y east
-    return None
-
-
-def check_item(item: MissionItem) -> int:
-    """MAV_MISSION_ACCEPTED, or the MAV_MISSION_RESULT refusing ``item`` at upload."""
-    if item.command in POSITION_COMMANDS:
-        if item.frame not in GLOBAL_FRAMES | LOCAL_FRAMES:
-            return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
-    elif item.frame not in GLOBAL_FRAMES | LOCAL_FRAMES | {MISSION_FRAME}:
-        return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
-    if item.frame in GLOBAL_FRAMES:
-        if not (math.isfinite(item.x) and -90.0 <= item.x <= 90.0):
-            return mavlink.MAV_MISSION_INVALID_PARAM5_X
-        if not (math.isfinite(item.y) and -180.0 <= item.y <= 180.0):
-            return mavlink.MAV_MISSION_INVALID_PARAM6_Y
-    elif item.frame in LOCAL_FRAMES:
-        if not math.isfinite(item.x):
-            return mavlink.MAV_MISSION_INVALID_PARAM5_X
-        if not math.isfinite(item.y):
-            return mavlink.MAV_MISSION_INVALID_PARAM6_Y
-    if item.command in (NAV_WAYPOINT, NAV_LOITER_TIME):
-        if math.isfinite(item.params[0]) and item.params[0] < 0:
-            return mavlink.MAV_MISSION_INVALID_PARAM1
-    return mavlink.MAV_MISSION_ACCEPTED
-
-
-class MissionRunner:
-    """Drives the boat through a mission: ``update(state)`` -> (command, reached seqs).
-
-    Times are the boat's simulated clock (``state.t``). ``current`` is the item being run.
-    """
-
-    def __init__(self, config: VehicleConfig):
-        self.config = config
-        self.mission: tuple[MissionItem, ...] = ()
-        self.current = 0
-        self.phase = Phase.EMPTY
-        self.cruise_speed = config.cruise_speed
-        self._since: float | None = None  # when the hold or drift began
-        self._leg_start: tuple[float, float] | None = None
-        self._skipped_logged: set[int] = set()
-
-    @property
-    def mission_state(self) -> int:
-        if self.phase is Phase.EMPTY:
-            return mavlink.MISSION_STATE_NO_MISSION
-        if self.phase is Phase.COMPLETE:
-            return mavlink.MISSION_STATE_COMPLETE
-        return mavlink.MISSION_STATE_ACTIVE
-
-    @property
-    def motors_on(self) -> bool:
-        return self.phase in (Phase.GOING, Phase.HOLDING)
-
-    def load(self, mission: Sequence[MissionItem]) -> None:
-        """Run ``mission`` from its first item (an empty one stops the boat)."""
-        self.mission = tuple(mission)
-        self.cruise_speed = self.config.cruise_speed
-        self._skipped_logged.clear()
-        self.jump(0)
-
-    def jump(self, seq: int) -> None:
-        """Run item ``seq`` now (0 <= seq < len(mission))."""
-        if not self.mission:
-            self.current, self.phase = 0, Phase.EMPTY
-            return
-        if not 0 <= seq < len(self.mission):
-            raise ValueError(f"seq {seq} is outside the mission (0..{len(self.mission) - 1})")
-        self.current, self.phase = seq, Phase.GOING
-        self._since, self._leg_start = None, None
-
-    def _advance(self, state: BoatState) -> None:
-        if self.current + 1 >= len(self.mission):
-            self.phase = Phase.COMPLETE
-            return
-        self.current += 1
-        self.phase = Phase.GOING
-        self._since, self._leg_start = None, state.position
-
-    def _radius(self, item: MissionItem) -> float:
-        index = 2 if item.command == NAV_LOITER_TIME else 1
-        value = item.params[index]
-        if math.isfinite(value) and value > 0:
-            return value
-        return self.config.acceptance_radius
-
-    def _steer(self, state: BoatState, target: tuple[float, float]) -> Command:
-        return boat.pursue(
-            state,
-            target,
-            previous=self._leg_start,
-            speed=self.cruise_speed,
-            limits=self.config.limits,
-            gains=self.config.gains,
-        )
-
-    def update(self, state: BoatState) -> tuple[Command, list[int]]:
-        """The command for now, and the seqs of the items reached since the last call."""
-        reached: list[int] = []
-        # Instant items (speed changes, skipped ones) fall through to the next item at once;
-        # one pass per item at most.
-        for _ in range(len(self.mission) + 1):
-            if self.phase in (Phase.EMPTY, Phase.COMPLETE):
-                return boat.DRIFT, reached
-            item = self.mission[self.current]
-            if self._leg_start is None:
-                self._leg_start = state.position
-            command = self._run_item(item, state, reached)
-            if command is not None:
-                return command, reached
-        return boat.DRIFT, reached
-
-    def _run_item(self, item: MissionItem, state: BoatState, reached: list[int]) -> Command | None:
-        """The command for ``item``, or None when it is done and the next one runs."""
-        if item.command == DO_CHANGE_SPEED:
-            speed = item.params[1]
-            self.cruise_speed = (
-                min(speed, self.config.limits.max_speed)
-                if math.isfinite(speed) and speed > 0
-                else self.config.cruise_speed
-            )
-            self._advance(state)
-            return None
-        if item.command not in POSITION_COMMANDS:
-            if item.seq not in self._skipped_logged:
-                self._skipped_logged.add(item.seq)
-                log.warning(
-                    "mission item %d: command %d is not supported, skipped", item.seq, item.command
-                )
-            self._advance(state)
-            return None
-        target = item_target(item, self.config.origin)
-        if self.phase is Phase.GOING:
-            if target is not None and boat.distance(state, target) > self._radius(item):
-                return self._steer(state, target)
-            reached.append(item.seq)
-            self._since = state.t
-            self.phase = Phase.HOLDING if item.command == NAV_WAYPOINT else Phase.DRIFTING
-        elapsed = state.t - (self._since if self._since is not None else state.t)
-        if self.phase is Phase.HOLDING:
-            hold = item.params[0] if math.isfinite(item.params[0]) else 0.0
-            if elapsed >= hold and item.autocontinue:
-                self._advance(state)
-                return None
-            return self._steer(state, target) if target is not None else boat.DRIFT
-        # Drifting: a loiter.
-        duration = math.inf if item.command == NAV_LOITER_UNLIM else item.params[0]
-        if not math.isfinite(duration) and item.command != NAV_LOITER_UNLIM:
-            duration = 0.0
-        if elapsed >= duration and item.autocontinue:
-            self._advance(state)
-            return None
-        return boat.DRIFT
-
-
-# --------------------------------------------------------------------------------------
-# The protocol.
-
-
 @dataclass
 class _Upload:
+    """An upload under way: who sends it, on which link, and what has come so far."""
+
     partner: tuple[int, int]
     link: Hashable | None
     count: int
@@ -389,6 +102,8 @@ class _Upload:
 
 @dataclass
 class _Snapshot:
+    """The mission as it was when a ground station asked for the list (its download)."""
+
     mission: tuple[MissionItem, ...]
     taken: float
 
@@ -411,7 +126,7 @@ class _Every:
 
 
 class MavlinkVehicle:
-    """The vehicle side of MAVLink for one boat (see the module docstring).
+    """The vehicle side of MAVLink for one boat (docs/vehicle.md).
 
     ``now`` is any monotonic clock in seconds (the node passes time.monotonic()); the
     mission itself runs on the boat's simulated time (``BoatState.t``).

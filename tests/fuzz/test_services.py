@@ -206,7 +206,8 @@ def test_services_count_every_bad_input_and_then_process_valid_traffic(
 ):
     import zenoh
 
-    from planner.ground import GroundStation, ZenohLink
+    from planner.ground import GroundStation
+    from planner.links import ZenohLink
 
     procs, stats_path = start_services(start_process, router, tmp_path)
     fusion, observer, glider, boat = (procs[n] for n in ("fusion", "observer", "glider", "boat"))

@@ -1,5 +1,5 @@
 """A real `swarm boat` (signed) and the ground station (planner.ground) over loopback
-UDP with 30% of the messages dropped each way by planner.ground.LossyLink on the ground
+UDP with 30% of the messages dropped each way by LossyLink (tests/support) on the ground
 side: a mission goes up and comes back whole, and signing holds (re-sent frames are
 fresh frames, never taken for replays). The ground station waits 0.15 s per answer
 (loopback answers in milliseconds) with generous retries, so the test stays short."""
@@ -13,8 +13,10 @@ import time
 import numpy as np
 import pytest
 from support import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
+from support.lossy_link import LossyLink
 
 from planner import ground
+from planner.links import MavutilLink
 from swarm.wire import signing
 from swarm.wire.mavlink import MissionItem
 
@@ -39,8 +41,8 @@ def test_a_signed_mission_survives_30_percent_loss_over_udp(start_process, tmp_p
     key_file = tmp_path / "boat.key"
     key = signing.write_key_file(key_file)
     port = pick_free_udp_port()
-    link = ground.LossyLink(
-        ground.MavutilLink(f"udpin:127.0.0.1:{port}", signing_key=key),
+    link = LossyLink(
+        MavutilLink(f"udpin:127.0.0.1:{port}", signing_key=key),
         np.random.default_rng(2024),
         send_loss=LOSS,
         receive_loss=LOSS,

@@ -4,7 +4,7 @@ The ground station (planner.ground.GroundStation, with its default timeouts and 
 talks to the vehicle (robots.mavlink_vehicle, its defaults) through real MAVLink 2 bytes
 on a simulated clock: ``Wire`` carries frames with a latency and runs the vehicle (its
 timers every 50 ms, its telemetry too) whenever the ground station waits. Loss is
-injected by the test transports: ``planner.ground.LossyLink`` around the ground's link
+injected by the test transports: ``LossyLink`` (tests/support) around the ground's link
 drops what the ground sends, ``LossyVehicle`` around the vehicle drops what the vehicle
 sends, each with probability 0.3 from a seeded numpy Generator.
 
@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from support.lossy_link import LossyLink
 
 from planner import ground
 from robots.boat import BoatState
@@ -200,7 +201,7 @@ def lossy_setup(seed: int, loss: float = LOSS, **station):
     vehicle.runner.load(old_mission())
     boat = LossyVehicle(vehicle, rng, outbound_loss=loss)
     wire = Wire(boat, clock)
-    link = ground.LossyLink(wire, rng, send_loss=loss)
+    link = LossyLink(wire, rng, send_loss=loss)
     station = ground.GroundStation(link, target_system=1, clock=clock, **station)
     return clock, boat, wire, link, station
 
@@ -346,7 +347,7 @@ def test_lossy_link_drops_at_its_rates():
             pass
 
     echo = Echo()
-    link = ground.LossyLink(echo, np.random.default_rng(5), send_loss=0.3, receive_loss=0.5)
+    link = LossyLink(echo, np.random.default_rng(5), send_loss=0.3, receive_loss=0.5)
     msg = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
     for _ in range(2000):
         link.send(msg)
@@ -354,4 +355,4 @@ def test_lossy_link_drops_at_its_rates():
     assert link.dropped_sent == pytest.approx(600, abs=70)
     assert link.dropped_received == pytest.approx(0.5 * link.sent, abs=70)
     with pytest.raises(ValueError, match="send_loss must be a probability"):
-        ground.LossyLink(echo, np.random.default_rng(0), send_loss=1.5)
+        LossyLink(echo, np.random.default_rng(0), send_loss=1.5)

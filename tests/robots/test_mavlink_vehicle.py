@@ -14,13 +14,8 @@ from planner import ground
 from robots import boat, flows
 from robots.boat import BoatState
 from robots.boat_node import tick
-from robots.mavlink_vehicle import (
-    GeoOrigin,
-    MavlinkVehicle,
-    Phase,
-    VehicleConfig,
-    item_target,
-)
+from robots.mavlink_vehicle import MavlinkVehicle, VehicleConfig
+from robots.mission_runner import GeoOrigin, Phase, item_target
 from swarm.wire.links import Codec
 from swarm.wire.mavlink import MissionItem, mavlink
 
@@ -409,16 +404,6 @@ def test_position_reports_map_the_tank_around_the_origin(vehicle):
     assert glob.hdg == 9000  # east
     assert (glob.vx, glob.vy) == (-5, 10)  # cm/s north, east
     assert "HOME_POSITION" in by_type
-
-
-def test_flat_earth_map_round_trips():
-    for east, north in [(0.0, 0.0), (4.5, 3.0), (-1000.0, 2500.0)]:
-        lat, lon = ORIGIN.to_global(east, north)
-        assert ORIGIN.to_local(lat, lon) == pytest.approx((east, north), abs=1e-9)
-    lat, _ = ORIGIN.to_global(0.0, 111.32)  # ~111 km per degree of latitude
-    assert (lat - ORIGIN.lat) * 1e3 == pytest.approx(1.0, rel=0.01)
-    with pytest.raises(ValueError, match="latitude"):
-        GeoOrigin(95.0, 0.0)
 
 
 def run_mission(vehicle: MavlinkVehicle, state: BoatState, flow, seconds: float, dt: float = 0.1):
