@@ -17,7 +17,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from planner.links import Link
-from swarm.wire.mavlink import Message, MissionItem, enum_name, mavlink, renumber
+from swarm.wire.mavlink import (
+    Message,
+    MissionItem,
+    enum_name,
+    mavlink,
+    mission_result_name,
+    renumber,
+)
 
 log = logging.getLogger(__name__)
 
@@ -47,10 +54,6 @@ class MissionRejected(MissionError):
     def __init__(self, message: str, result: int):
         super().__init__(message)
         self.result = result
-
-
-def result_name(result: int) -> str:
-    return enum_name("MAV_MISSION_RESULT", result)
 
 
 # --------------------------------------------------------------------------------------
@@ -160,11 +163,9 @@ class Operation:
             return None
         if msg.type == mavlink.MAV_MISSION_ACCEPTED:
             return None
+        why = mission_result_name(msg.type)
         return self._fail(
-            MissionRejected(
-                f"{self.name}: system {self.target[0]} refused with {result_name(msg.type)}",
-                msg.type,
-            )
+            MissionRejected(f"{self.name}: system {self.target[0]} refused with {why}", msg.type)
         )
 
 

@@ -19,7 +19,7 @@ from typing import ClassVar
 
 from robots.boat import BoatState, Command
 from robots.mission_runner import MissionRunner, Phase, RunnerConfig, check_item
-from swarm.wire.mavlink import Message, MissionItem, enum_name, mavlink
+from swarm.wire.mavlink import Message, MissionItem, mavlink, mission_result_name
 from swarm.wire.rejects import RejectCounter
 from swarm.wire.signing import SigningKey, Verifier
 
@@ -282,7 +282,7 @@ class MavlinkVehicle:
             reason = str(exc)
         else:
             result = check_item(item)
-            reason = mavlink_result_name(result)
+            reason = mission_result_name(result)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self.rejections.reject("invalid item", f"item {msg.seq}: {reason}")
             self._upload = None
@@ -360,7 +360,7 @@ class MavlinkVehicle:
             log.warning(
                 "upload cancelled by system %d (%s); the old mission stays",
                 partner[0],
-                mavlink_result_name(msg.type),
+                mission_result_name(msg.type),
             )
             self._upload = None
         else:
@@ -551,8 +551,3 @@ class MavlinkVehicle:
         if self._position.due(now):
             out.extend(Outbound(m, None) for m in self.positions(now, state))
         return command, out
-
-
-def mavlink_result_name(result: int) -> str:
-    """``MAV_MISSION_ACCEPTED`` for 0."""
-    return enum_name("MAV_MISSION_RESULT", result)

@@ -87,6 +87,11 @@ def enum_name(enum: str, value: int) -> str:
     return entry.name if entry is not None else f"{enum}({value})"
 
 
+def mission_result_name(result: int) -> str:
+    """``MAV_MISSION_ACCEPTED`` for 0: a MISSION_ACK's result, for log lines and errors."""
+    return enum_name("MAV_MISSION_RESULT", result)
+
+
 def message_name(message_id: int) -> str:
     """``MISSION_COUNT`` for 44."""
     cls = mavlink.mavlink_map.get(message_id)
