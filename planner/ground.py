@@ -16,10 +16,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from planner.links import Link
+from planner.links import GCS_COMPONENT, GCS_SYSTEM, Link
 from swarm.wire.mavlink import (
     Message,
     MissionItem,
+    addressed_to,
     enum_name,
     mavlink,
     mission_result_name,
@@ -76,12 +77,14 @@ class Operation:
         *,
         timeout: float = DEFAULT_TIMEOUT,
         retries: int = DEFAULT_RETRIES,
+        own: tuple[int, int] = (GCS_SYSTEM, GCS_COMPONENT),
     ):
         if not (math.isfinite(timeout) and timeout > 0):
             raise ValueError(f"timeout must be a positive number of seconds, got {timeout}")
         if not isinstance(retries, int) or retries < 0:
             raise ValueError(f"retries must be a non-negative integer, got {retries!r}")
         self.target = (target_system, target_component)
+        self.own = own  # this ground station's ids: what the vehicle's answers are addressed to
         self.timeout = timeout
         self.retries = retries
         self.done = False
@@ -134,8 +137,10 @@ class Operation:
         raise NotImplementedError
 
     def handle(self, msg: Message, now: float) -> list[Message]:
-        """Messages to send in answer to ``msg`` (ignored unless from the target)."""
-        if self.done or not self._from_target(msg):
+        """Messages to send in answer to ``msg``: ignored unless it comes from the target and
+        is addressed to this ground station (the vehicle also answers other ground stations
+        on the same link: their acks are not ours)."""
+        if self.done or not self._from_target(msg) or not addressed_to(msg, *self.own):
             return []
         return self.react(msg, now)
 
@@ -472,7 +477,7 @@ class GroundStation:
         return self.target_system, self.target_component
 
     def _kwargs(self) -> dict:
-        return {"timeout": self.timeout, "retries": self.retries}
+        return {"timeout": self.timeout, "retries": self.retries, "own": self.link.ids}
 
     def upload(self, items: Sequence[MissionItem]) -> int:
         """Upload ``items``; the number of items accepted."""

@@ -35,9 +35,12 @@ class LinkError(RuntimeError):
 class Link(Protocol):
     """Where messages go and come from.
 
-    ``receive`` may return None before ``timeout`` (the caller asks again). A link may
-    also have ``rejections``, a mapping of reason -> count of frames it refused (signing).
+    ``receive`` may return None before ``timeout`` (the caller asks again); ``ids`` are
+    this end's MAVLink system and component. A link may also have ``rejections``, a
+    mapping of reason -> count of frames it refused (signing).
     """
+
+    ids: tuple[int, int]
 
     def send(self, msg: Message) -> None: ...
 
@@ -66,6 +69,7 @@ class MavutilLink:
         signing_key: SigningKey | None = None,
     ):
         self.url = url
+        self.ids = (system, component)
         self.verifier = _verifier(signing_key)
         try:
             self.connection = connect(url, system, component, signing_key=signing_key)
@@ -113,6 +117,7 @@ class ZenohLink:
     ):
         from swarm.wire import keys
 
+        self.ids = (system, component)
         self.codec = Codec(system, component, signing_key=signing_key)
         self._decoder = Codec(system, component)
         self.verifier = _verifier(signing_key)

@@ -19,7 +19,7 @@ from typing import ClassVar
 
 from robots.boat import BoatState, Command
 from robots.mission_runner import MissionRunner, Phase, RunnerConfig, check_item
-from swarm.wire.mavlink import Message, MissionItem, mavlink, mission_result_name
+from swarm.wire.mavlink import Message, MissionItem, addressed_to, mavlink, mission_result_name
 from swarm.wire.rejects import RejectCounter
 from swarm.wire.signing import SigningKey, Verifier
 
@@ -198,12 +198,7 @@ class MavlinkVehicle:
             return []
 
     def _for_me(self, msg: Message) -> bool:
-        system = getattr(msg, "target_system", 0)
-        component = getattr(msg, "target_component", 0)
-        return system in (0, self.config.system_id) and component in (
-            0,
-            self.config.component_id,
-        )
+        return addressed_to(msg, self.config.system_id, self.config.component_id)
 
     @staticmethod
     def _partner(msg: Message) -> tuple[int, int]:

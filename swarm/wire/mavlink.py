@@ -87,6 +87,14 @@ def enum_name(enum: str, value: int) -> str:
     return entry.name if entry is not None else f"{enum}({value})"
 
 
+def addressed_to(msg: Message, system: int, component: int) -> bool:
+    """Whether ``msg`` is for ``system``/``component``, by MAVLink's routing rule: a target
+    of 0, or no target field at all (a broadcast message), means everyone."""
+    return getattr(msg, "target_system", 0) in (0, system) and getattr(
+        msg, "target_component", 0
+    ) in (0, component)
+
+
 def mission_result_name(result: int) -> str:
     """``MAV_MISSION_ACCEPTED`` for 0: a MISSION_ACK's result, for log lines and errors."""
     return enum_name("MAV_MISSION_RESULT", result)

@@ -179,8 +179,9 @@ def wait_output(process: RunningProcess, *texts: str, timeout: float = WAIT) -> 
 
 
 def upload_when_free(station, items, timeout: float = WAIT) -> int:
-    """Upload ``items``; while a fuzzed upload from another system holds the boat (it is
-    denied until the vehicle gives that one up, after ~6 s), ask again every 0.5 s."""
+    """Upload ``items``; while a fuzzed upload from another system holds the boat (ours is
+    denied until the vehicle gives that one up, after (max_retries + 1) x item_timeout =
+    16 s without items), ask again every 0.5 s."""
     from planner.ground import MissionRejected
 
     deadline = time.monotonic() + timeout

@@ -115,7 +115,8 @@ class Wire:
 
     def __init__(self, boat: LossyVehicle, clock: SimClock, latency: float = LATENCY):
         self.boat, self.clock, self.latency = boat, clock, latency
-        self.ground_codec, self.ground_decoder = Codec(255, 190), Codec(255, 190)
+        self.ids = (255, 190)
+        self.ground_codec, self.ground_decoder = Codec(*self.ids), Codec(*self.ids)
         vehicle_ids = (boat.vehicle.config.system_id, boat.vehicle.config.component_id)
         self.vehicle_codec, self.vehicle_decoder = Codec(*vehicle_ids), Codec(*vehicle_ids)
         self.state = BoatState(1.0, 1.0)

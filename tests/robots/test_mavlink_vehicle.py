@@ -251,6 +251,32 @@ def test_another_ground_station_is_denied_during_an_upload(vehicle):
     assert done.type == mavlink.MAV_MISSION_ACCEPTED
 
 
+def test_an_answer_to_another_ground_station_does_not_end_ours(vehicle):
+    """The boat answers every ground station on its link. When it gives up another one's
+    upload, its MAV_MISSION_OPERATION_CANCELLED goes to that station: a ground station
+    uploading meanwhile must not take it for its own refusal (the fuzz test of the running
+    services failed so when the fuzzing's upload timed out during the valid one)."""
+    other, ours = Gcs(vehicle, OTHER_GCS, link="zenoh"), Gcs(vehicle)
+    other.send(other.count(3))  # and then nothing
+    (denied,) = ours.send(ours.count(2))
+    assert denied.type == mavlink.MAV_MISSION_DENIED
+    patience = (vehicle.config.max_retries + 1) * vehicle.config.item_timeout
+    (cancelled,) = ours.poll(patience + 0.1)  # what the shared link carries to every station
+    assert cancelled.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
+    assert (cancelled.target_system, cancelled.target_component) == OTHER_GCS
+    items = waypoints(2)
+    operation = ground.Upload(items, 1, 1, own=GCS)
+    operation.start(patience)
+    assert operation.handle(cancelled, patience) == [] and not operation.done
+    (request,) = ours.send(ours.count(2), patience)
+    replies = operation.handle(request, patience)
+    for _ in items:
+        (reply,) = ours.send(replies[0], patience)
+        replies = operation.handle(reply, patience)
+    assert operation.done and operation.error is None and operation.result == 2
+    assert len(vehicle.mission) == 2
+
+
 def test_the_same_ground_station_restarts_its_upload(vehicle):
     gcs = Gcs(vehicle)
     gcs.send(gcs.count(3))

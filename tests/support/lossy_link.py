@@ -32,6 +32,10 @@ class LossyLink:
         self.sent = self.received = 0
 
     @property
+    def ids(self) -> tuple[int, int]:
+        return self.link.ids
+
+    @property
     def rejections(self) -> dict[str, int]:
         return dict(getattr(self.link, "rejections", {}))
 
