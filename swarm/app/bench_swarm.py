@@ -1,64 +1,11 @@
 """`swarm bench swarm`: the whole swarm as real processes, measured while it runs.
 
-It runs a scenario (default ``deploy/bench_swarm.toml``: the double gyre with 20,000
-particles, 10 world snapshots per second, four aerial observers whose fields of view
-overlap but leave a strip unseen, two gliders, the fusion) with the launcher of
-``swarm up`` (:class:`swarm.app.launcher.Launcher`) on a free port, for ``--seconds`` of world
-time (world steps = seconds * rate), and measures, from the bench process itself:
-
-- **Latency**: for every CoherentSets the launcher's monitor receives, its receive time
-  minus each ``source_stamps`` entry (an observer's or glider's publication time), as
-  ``swarm up``'s evaluation computes it (swarm/evaluation.py); p50, p95, max in ms, over
-  the whole run and over the steady part (after the warm-up). The fusion's own update
-  time (its stats file, ``update_ms``) is reported next to it, and the target is on the
-  p95 latency minus one median update: what the swarm adds to the estimator's own work.
-- **Traffic**, per key class (truth, observations, fixes, sets): messages and payload
-  bytes the monitor's subscriber on each key heard (``Monitor.traffic()``), per second
-  over the steady part (from the end of the warm-up until the world's last step).
-- **Dropped snapshots**: world steps published (the world's own count) against truths
-  the observers received (their exit lines), snapshots the fusion released, assembled
-  and fused, sets published and received, and the fusion's rejected / late / skipped
-  counters (its stats file).
-- **Memory**: the resident set (VmRSS in /proc/<pid>/status) of every process (router,
-  world, each observer and glider, the fusion, and this process) every ``sample_every``
-  seconds; at the start of the steady part, at the end, the maximum, and the slope of a
-  least-squares line through the second half of the steady part in MiB per minute (bounded
-  buffers, such as the sensors' history of 256 batches, fill during the first half; the
-  slope over the whole steady part is reported beside it). CPU use per process
-  (/proc/<pid>/stat) over the same part, for context on a shared machine.
-- **Backlog**: the lag between the world's latest step and the fusion's latest fused
-  time (both as the monitor heard them), in world steps, sampled with the memory, and
-  its slope; the fusion's estimator queue (``backlog=`` of its status lines, every 5 s),
-  open times and snapshots unprocessed at exit (its stats file).
-
-Targets (JSON ``targets``: bound, measured value, met):
-
-- ``latency_p95_beyond_update_ms <= 150``: p95 latency of the steady part minus the
-  median estimator update.
-- ``memory_slope_mb_per_min <= 1.0`` for the worst swarm process (this process is
-  reported but not judged: its monitor keeps every truth for the evaluation, by design).
-  Why 1 MiB/min: keeping any message by mistake grows far faster (one truth is ~480 KB at
-  10 Hz, 280 MiB/min; one observer's batch ~115 KB, 67 MiB/min; even one 1 KB object per
-  fused snapshot is 0.6 MiB/min of Python objects, close to the bound), while a process
-  that does not leak shows only allocator noise and bounded buffers that fill and then
-  stay (the warm-up and the first half of the steady part are excluded) and a few MiB of
-  jitter, which a line fitted over a minute flattens to well under 1 MiB/min. 1 MiB/min
-  is also what a day-long mission could absorb (1.4 GiB).
-- ``lag_slope_steps_per_min <= 2.0``: the lag is quantised in steps and one sample can
-  catch the world just after a tick and the fusion just before its update (+-1 step of
-  noise, a fitted slope error of a fraction of a step per minute over two minutes);
-  a fusion that keeps up only 97% of the time drops behind by 18 steps a minute.
-
-With ``--quick`` (2,000 particles, two observers, one glider, 8 s, a 2 s warm-up) the
-run takes a few seconds and its slopes are noise: for the test, not for conclusions.
-
-The JSON goes to ``--out``; a markdown table of the results goes to stdout (the README
-quotes it); the processes' output and this module's log go to stderr. The exit code is
-0 when the run itself worked, whether or not a target was met; 1 when a process failed,
-the run was interrupted or no coherent sets were received.
-
-The measuring thread only reads /proc and the monitor's counters; everything is computed
-after the run by plain functions of the samples (:func:`analyse`), testable without zenoh.
+It runs a scenario (default ``deploy/bench_swarm.toml``) with the launcher of ``swarm up``
+on a free port for ``--seconds`` of world time, samples every process's memory and CPU
+(/proc) and the launcher's monitor while it runs, and writes the figures of
+swarm.app.bench_swarm_analysis (latency, traffic, dropped snapshots, memory, backlog and
+their targets) as JSON to ``--out`` and as markdown tables to stdout. ``--quick`` is a
+few-second run for the tests. docs/benchmarks.md says what is measured, how and why.
 """
 
 from __future__ import annotations
@@ -66,47 +13,37 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.metadata
-import json
 import logging
 import math
 import os
 import platform
-import re
 import socket
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
-
 from swarm.app import DEPLOY, REPO_ROOT
 from swarm.app import scenario as scenario_mod
+from swarm.app.bench_swarm_analysis import (
+    BENCH,
+    Sample,
+    analyse,
+    describe,
+    fmt,
+    markdown,
+    parse_line,
+)
 from swarm.app.scenario import Scenario
+from swarm.wire import jsonio
 
 log = logging.getLogger(__name__)
 
 DEFAULT_SCENARIO = DEPLOY / "bench_swarm.toml"
 MIB = 2**20
-
-# name -> (bound, comparison)
-TARGETS: Mapping[str, tuple[float, str]] = {
-    "latency_p95_beyond_update_ms": (150.0, "<="),
-    "memory_slope_mb_per_min": (1.0, "<="),
-    "lag_slope_steps_per_min": (2.0, "<="),
-}
-
-# Monitor kinds -> key classes of the JSON.
-KEY_CLASSES: Mapping[str, str] = {
-    "truth": "truth",
-    "observation": "observations",
-    "glider": "fixes",
-    "sets": "sets",
-}
-BENCH = "bench"  # this process (the launcher and its monitor) in the memory table
 
 
 @dataclass(frozen=True)
@@ -191,22 +128,6 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
         return f"tcp/{host}:{sock.getsockname()[1]}"
 
 
-def coverage(scenario: Scenario, resolution: int = 400) -> float | None:
-    """Fraction of the world's domain inside at least one (initial) field of view."""
-    from robots.flows import make_flow
-    if scenario.world is None:
-        return None
-    (xmin, xmax), (ymin, ymax) = make_flow(scenario.world.flow).bounds
-    x = np.linspace(xmin, xmax, 2 * resolution)
-    y = np.linspace(ymin, ymax, resolution)
-    gx, gy = np.meshgrid(x, y)
-    seen = np.zeros(gx.shape, dtype=bool)
-    for o in scenario.observers:
-        x0, x1, y0, y1 = o.fov
-        seen |= (gx >= x0) & (gx <= x1) & (gy >= y0) & (gy <= y1)
-    return float(seen.mean())
-
-
 # --------------------------------------------------------------------------------------
 # Reading /proc
 
@@ -238,43 +159,7 @@ def read_cpu_s(pid: int) -> float | None:
 
 
 # --------------------------------------------------------------------------------------
-# The processes' output
-
-
-_STATUS = re.compile(
-    r"status: updates=(?P<updates>\d+) snapshots=(?P<snapshots>\d+) accepted=(?P<accepted>\d+)"
-    r" rejected=(?P<rejected>\d+) late=(?P<late>\d+) tracked=(?P<tracked>\d+) live=\S+"
-    r" backlog=(?P<backlog>\d+)"
-)
-_SENSOR_STOPPED = re.compile(
-    r"(?P<role>observer|glider) (?P<id>\S+) stopped: (?P<published>\d+) \w+ published, "
-    r"(?P<received>\d+) truths received(?: \((?P<superseded>\d+) superseded\))?"
-    r"(?:, rejected (?P<rejected>.*))?$"
-)
-_WORLD_STOPPED = re.compile(r"world stopped \(id \S+\): published (?P<published>\d+) truths")
-
-
-def parse_line(line: str) -> tuple[str, dict[str, Any]] | None:
-    """What a process's output line says that the benchmark uses, or None.
-
-    ``("fusion_status", {...})`` for the fusion's status lines, ``("sensor_stopped",
-    {...})`` for an observer's or glider's exit line, ``("world_stopped", {...})``.
-    """
-    if m := _STATUS.search(line):
-        return "fusion_status", {k: int(v) for k, v in m.groupdict().items()}
-    if m := _SENSOR_STOPPED.search(line):
-        d = m.groupdict()
-        return "sensor_stopped", {
-            "role": d["role"],
-            "id": d["id"],
-            "published": int(d["published"]),
-            "received": int(d["received"]),
-            "superseded": None if d["superseded"] is None else int(d["superseded"]),
-            "rejected": None if d["rejected"] is None else d["rejected"].strip(),
-        }
-    if m := _WORLD_STOPPED.search(line):
-        return "world_stopped", {"published": int(m["published"])}
-    return None
+# What the swarm says and does while it runs
 
 
 class OutputTap:
@@ -305,21 +190,6 @@ class OutputTap:
     def snapshot(self) -> list[tuple[float, str, str, dict[str, Any]]]:
         with self._lock:
             return list(self.events)
-
-
-# --------------------------------------------------------------------------------------
-# Sampling while the swarm runs
-
-
-@dataclass
-class Sample:
-    t: float  # seconds since the world's start (its ready line)
-    rss_mb: dict[str, float]
-    cpu_s: dict[str, float]
-    traffic: dict[str, dict[str, int]]
-    world_t: float | None  # latest world time the monitor heard
-    sets_t: float | None  # world time of the latest CoherentSets
-    latencies: int  # latencies recorded so far
 
 
 class Sampler(threading.Thread):
@@ -389,283 +259,6 @@ class Sampler(threading.Thread):
 
 
 # --------------------------------------------------------------------------------------
-# Analysis (plain functions of the samples)
-
-
-def slope_per_min(times_s: Sequence[float], values: Sequence[float]) -> float | None:
-    """Slope of the least-squares line through (time, value), per minute; None with fewer
-    than two distinct times."""
-    t = np.asarray(times_s, dtype=float)
-    v = np.asarray(values, dtype=float)
-    keep = np.isfinite(t) & np.isfinite(v)
-    t, v = t[keep], v[keep]
-    if t.size < 2 or np.ptp(t) == 0:
-        return None
-    return float(np.polyfit(t / 60.0, v, 1)[0])
-
-
-def percentiles(values: Sequence[float]) -> dict[str, float | int | None]:
-    v = np.asarray(values, dtype=float)
-    if v.size == 0:
-        return {"p50": None, "p95": None, "max": None, "count": 0}
-    p50, p95 = np.percentile(v, [50, 95])
-    return {"p50": float(p50), "p95": float(p95), "max": float(v.max()), "count": int(v.size)}
-
-
-def steady(samples: Sequence[Sample], start: float, end: float | None) -> list[Sample]:
-    """Samples with start <= t <= end (end None: no upper limit); all samples if fewer
-    than two fall inside (a run too short for its warm-up)."""
-    inside = [s for s in samples if s.t >= start and (end is None or s.t <= end)]
-    return inside if len(inside) >= 2 else list(samples)
-
-
-def memory_summary(samples: Sequence[Sample], window: Sequence[Sample]) -> dict[str, Any]:
-    """Per process: RSS at the window's start and end, the run's max, the slope over the
-    second half of the window (judged) and over all of it (reported).
-
-    Why the second half: bounded buffers fill during the first part of a run (the sensors'
-    history keeps 256 batches, 25.6 s at 10 Hz, ~30 MiB for an observer of the bench
-    scenario) and then stay flat; a leak keeps growing in the second half too."""
-    names = sorted({n for s in samples for n in s.rss_mb}, key=_process_order)
-    out: dict[str, Any] = {}
-    for name in names:
-        series = [(s.t, s.rss_mb[name]) for s in window if name in s.rss_mb]
-        everything = [s.rss_mb[name] for s in samples if name in s.rss_mb]
-        middle = (series[0][0] + series[-1][0]) / 2 if series else 0.0
-        late = [(t, v) for t, v in series if t >= middle]
-        out[name] = {
-            "start": series[0][1] if series else None,
-            "end": series[-1][1] if series else None,
-            "max": max(everything) if everything else None,
-            "slope_mb_per_min": slope_per_min([t for t, _ in late], [v for _, v in late]),
-            "slope_whole_window_mb_per_min": slope_per_min(
-                [t for t, _ in series], [v for _, v in series]
-            ),
-            "samples": len(series),
-        }
-    return out
-
-
-def cpu_summary(window: Sequence[Sample]) -> dict[str, float | None]:
-    """Per process: CPU use over the window, in % of one core."""
-    if len(window) < 2:
-        return {}
-    first, last = window[0], window[-1]
-    span = last.t - first.t
-    out: dict[str, float | None] = {}
-    for name in sorted(set(first.cpu_s) & set(last.cpu_s), key=_process_order):
-        used = last.cpu_s[name] - first.cpu_s[name]
-        out[name] = None if span <= 0 else round(100.0 * used / span, 1)
-    return out
-
-
-def traffic_summary(
-    window: Sequence[Sample], final: Mapping[str, Mapping[str, int]] | None
-) -> dict[str, Any]:
-    """Per key class: totals over the run and rates over the window."""
-    out: dict[str, Any] = {}
-    first = window[0] if window else None
-    last = window[-1] if window else None
-    span = 0.0 if first is None or last is None else last.t - first.t
-    for kind, name in KEY_CLASSES.items():
-        total = (final or {}).get(kind) or (last.traffic.get(kind) if last else None) or {}
-        messages, nbytes = int(total.get("messages", 0)), int(total.get("bytes", 0))
-        row: dict[str, Any] = {
-            "messages": messages,
-            "bytes": nbytes,
-            "mean_bytes": None if messages == 0 else nbytes / messages,
-            "messages_per_s": None,
-            "bytes_per_s": None,
-        }
-        if first is not None and last is not None and span > 0:
-            a, b = first.traffic.get(kind, {}), last.traffic.get(kind, {})
-            row["messages_per_s"] = (b.get("messages", 0) - a.get("messages", 0)) / span
-            row["bytes_per_s"] = (b.get("bytes", 0) - a.get("bytes", 0)) / span
-        out[name] = row
-    return out
-
-
-def lag_summary(window: Sequence[Sample], dt: float) -> dict[str, Any]:
-    """The world's latest step minus the fusion's latest fused step, over the window."""
-    series = [
-        (round(s.t, 3), (s.world_t - s.sets_t) / dt)
-        for s in window
-        if s.world_t is not None and s.sets_t is not None
-    ]
-    lags = [lag for _, lag in series]
-    return {
-        "series": [[t, round(lag, 3)] for t, lag in series],
-        "mean": float(np.mean(lags)) if lags else None,
-        "max": float(np.max(lags)) if lags else None,
-        "slope_steps_per_min": slope_per_min([t for t, _ in series], lags),
-    }
-
-
-def _process_order(name: str) -> tuple[int, str]:
-    order = ("router", "world", "observer", "glider", "fusion", BENCH)
-    role = name.split("/", 1)[0]
-    return (order.index(role) if role in order else len(order) - 1, name)
-
-
-def evaluate_targets(measured: Mapping[str, float | None]) -> dict[str, Any]:
-    """``{name: {"target", "op", "measured", "met"}}``; a missing measurement is not met."""
-    out: dict[str, Any] = {}
-    for name, (bound, op) in TARGETS.items():
-        value = measured.get(name)
-        ok = value is not None and math.isfinite(value)
-        met = ok and (value <= bound if op == "<=" else value >= bound)  # type: ignore[operator]
-        out[name] = {"target": bound, "op": op, "measured": value, "met": bool(met)}
-    return out
-
-
-def _finite(value: Any) -> float | None:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) else None
-
-
-def snapshot_summary(
-    events: Sequence[tuple[float, str, str, dict[str, Any]]],
-    stats: Mapping[str, Any] | None,
-    traffic: Mapping[str, Any],
-    world_steps: int,
-) -> dict[str, Any]:
-    """World steps published against what the sensors and the fusion made of them."""
-    world = [d for _, _, kind, d in events if kind == "world_stopped"]
-    sensors = {
-        f"{d['role']}/{d['id']}": {k: v for k, v in d.items() if k not in ("role", "id")}
-        for _, _, kind, d in events
-        if kind == "sensor_stopped"
-    }
-    published = world[-1]["published"] if world else None
-    s = stats or {}
-    fused = s.get("snapshots_fused")
-    return {
-        "world_steps_planned": world_steps + 1,
-        "world_steps_published": published,
-        "truths_received_by_monitor": traffic["truth"]["messages"],
-        "sensors": sensors,
-        "snapshots_released": s.get("snapshots_released"),
-        "snapshots_assembled": s.get("snapshots_assembled"),
-        "snapshots_fused": fused,
-        "snapshots_dropped": None
-        if published is None or fused is None
-        else int(published) - int(fused),
-        "snapshots_skipped": s.get("snapshots_skipped"),
-        "updates_published": s.get("updates_published"),
-        "sets_received_by_monitor": traffic["sets"]["messages"],
-        "accepted": s.get("accepted"),
-        "rejected": s.get("rejected"),
-        "late_dropped": s.get("late_dropped"),
-        "duplicates": s.get("duplicates"),
-        "estimator_errors": s.get("estimator_errors"),
-        "unprocessed_at_exit": s.get("unprocessed_at_exit"),
-        "open_times_at_exit": s.get("open_times"),
-        "tracked_particles": s.get("tracked_particles"),
-    }
-
-
-def fusion_queue_summary(
-    events: Sequence[tuple[float, str, str, dict[str, Any]]],
-    started_at: float | None,
-    start: float,
-    end: float | None,
-) -> dict[str, Any]:
-    """The fusion's estimator queue (``backlog=`` of its status lines) over time."""
-    if started_at is None:
-        return {"series": [], "max": None, "slope_per_min": None}
-    series = [
-        (round(at - started_at, 3), d["backlog"])
-        for at, _, kind, d in events
-        if kind == "fusion_status"
-    ]
-    inside = [(t, b) for t, b in series if t >= start and (end is None or t <= end)]
-    return {
-        "series": [list(p) for p in series],
-        "max": max((b for _, b in series), default=None),
-        "slope_per_min": slope_per_min([t for t, _ in inside], [b for _, b in inside]),
-    }
-
-
-def analyse(
-    *,
-    settings: Settings,
-    scenario: Scenario,
-    samples: Sequence[Sample],
-    events: Sequence[tuple[float, str, str, dict[str, Any]]],
-    started_at: float | None,
-    world_done_at: float | None,
-    latencies_ms: Sequence[float],
-    final_traffic: Mapping[str, Mapping[str, int]] | None,
-    summary: Mapping[str, Any],
-) -> dict[str, Any]:
-    """Every figure of the JSON, from what was sampled and the launcher's summary."""
-    assert scenario.world is not None
-    world = scenario.world
-    done = None if world_done_at is None or started_at is None else world_done_at - started_at
-    window = steady(samples, settings.warmup, None)  # memory: until the stop began
-    busy = steady(samples, settings.warmup, done)  # rates, lag, CPU: while the world ran
-    fusion = summary.get("fusion") or {}
-    stats = fusion.get("stats") if isinstance(fusion.get("stats"), dict) else None
-
-    warm = next((s for s in samples if s.t >= settings.warmup), None)
-    first_steady = warm.latencies if warm is not None else 0
-    latencies = np.asarray(latencies_ms, dtype=float)
-    update = (stats or {}).get("update_ms") or {}
-    steady_latency = percentiles(latencies[first_steady:])
-    update_p50 = _finite(update.get("p50"))
-    beyond = (
-        None
-        if steady_latency["p95"] is None or update_p50 is None
-        else steady_latency["p95"] - update_p50
-    )
-
-    memory = memory_summary(samples, window)
-    judged = {n: m for n, m in memory.items() if n != BENCH}
-    slopes = [m["slope_mb_per_min"] for m in judged.values() if m["slope_mb_per_min"] is not None]
-    worst = max(judged, key=lambda n: judged[n]["slope_mb_per_min"] or -math.inf, default=None)
-    traffic = traffic_summary(busy, final_traffic)
-    lag = lag_summary(busy, world.dt)
-
-    measured = {
-        "latency_p95_beyond_update_ms": beyond,
-        "memory_slope_mb_per_min": max(slopes) if slopes else None,
-        "lag_slope_steps_per_min": lag["slope_steps_per_min"],
-    }
-    return {
-        "latency_ms": {
-            "steady": steady_latency,
-            "all": percentiles(latencies),
-            "update_ms": {k: update.get(k) for k in ("p50", "p95", "max", "mean", "count")},
-            "p95_beyond_update": beyond,
-            "steady_from_s": settings.warmup,
-        },
-        "traffic": traffic,
-        "snapshots": snapshot_summary(events, stats, traffic, world.steps),
-        "memory_mb": memory,
-        "memory_worst_process": worst,
-        "cpu_percent": cpu_summary(busy),
-        "backlog": {
-            "lag_steps": lag,
-            "fusion_queue": fusion_queue_summary(events, started_at, settings.warmup, done),
-            "unprocessed_at_exit": (stats or {}).get("unprocessed_at_exit"),
-            "open_times_at_exit": (stats or {}).get("open_times"),
-        },
-        "windows_s": {
-            "warmup": settings.warmup,
-            "world_done": None if done is None else round(done, 3),
-            "last_sample": round(samples[-1].t, 3) if samples else None,
-            "samples": len(samples),
-        },
-        "ari_vs_offline_truth": fusion.get("ari_vs_offline_truth"),
-        "evaluation_s": (fusion.get("evaluation") or {}).get("seconds"),
-        "targets": evaluate_targets(measured),
-    }
-
-
-# --------------------------------------------------------------------------------------
 # Running it
 
 
@@ -684,24 +277,6 @@ def machine_info() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "zenoh": zenoh_version,
-    }
-
-
-def describe(scenario: Scenario) -> dict[str, Any]:
-    w = scenario.world
-    assert w is not None
-    return {
-        "name": scenario.name,
-        "flow": w.flow,
-        "particles": w.n_particles,
-        "layout": w.layout,
-        "dt": w.dt,
-        "rate_hz": w.rate,
-        "steps": w.steps,
-        "observers": {o.id: list(o.fov) for o in scenario.observers},
-        "gliders": [g.id for g in scenario.gliders],
-        "coverage": coverage(scenario),
-        "router": scenario.router_endpoint,
     }
 
 
@@ -758,7 +333,7 @@ def run_benchmark(
     }
     results.update(
         analyse(
-            settings=settings,
+            warmup=settings.warmup,
             scenario=scenario,
             samples=sampler.samples,
             events=tap.snapshot(),
@@ -771,102 +346,6 @@ def run_benchmark(
     )
     results["elapsed_s"] = round(time.monotonic() - began, 3)
     return results, result.exit_code
-
-
-# --------------------------------------------------------------------------------------
-# Output
-
-
-def _f(value: Any, spec: str = ".1f") -> str:
-    value = _finite(value)
-    return "-" if value is None else format(value, spec)
-
-
-def _n(count: int, noun: str) -> str:
-    return f"{count} {noun}{'' if count == 1 else 's'}"
-
-
-def markdown(results: Mapping[str, Any]) -> str:
-    """The results as markdown tables (the README quotes them)."""
-    s = results["scenario"]
-    lat = results["latency_ms"]
-    snap = results["snapshots"]
-    lag = results["backlog"]["lag_steps"]
-    queue_ = results["backlog"]["fusion_queue"]
-    lines = [
-        f"{s['particles']:,} particles ({s['flow']}), {_n(len(s['observers']), 'observer')} "
-        f"(covering {_f(100 * (s['coverage'] or 0), '.0f')}% of the box), "
-        f"{_n(len(s['gliders']), 'glider')}, {s['steps']} steps at {s['rate_hz']:g} Hz; "
-        f"steady part from {results['windows_s']['warmup']:g} s; "
-        f"{results['machine']['cpus']} CPUs, load {results['machine']['loadavg_at_start']}",
-        "",
-        "| quantity | p50 | p95 | max |",
-        "|---|---:|---:|---:|",
-    ]
-    for label, row in (
-        ("latency, steady (ms)", lat["steady"]),
-        ("latency, whole run (ms)", lat["all"]),
-        ("estimator update (ms)", lat["update_ms"]),
-    ):
-        lines.append(f"| {label} | {_f(row['p50'])} | {_f(row['p95'])} | {_f(row['max'])} |")
-    lines += [
-        "",
-        "| key class | messages | msg/s | KB/s | mean KB |",
-        "|---|---:|---:|---:|---:|",
-    ]
-    for name, row in results["traffic"].items():
-        lines.append(
-            f"| {name} | {row['messages']:,} | {_f(row['messages_per_s'])} "
-            f"| {_f(None if row['bytes_per_s'] is None else row['bytes_per_s'] / 1e3)} "
-            f"| {_f(None if row['mean_bytes'] is None else row['mean_bytes'] / 1e3, '.2f')} |"
-        )
-    skipped = snap.get("snapshots_skipped") or {}
-    rejected = snap.get("rejected") or {}
-    lines += [
-        "",
-        "| snapshots | count |",
-        "|---|---:|",
-        f"| world steps published | {snap['world_steps_published']} |",
-        f"| snapshots fused (reference included) | {snap['snapshots_fused']} |",
-        f"| dropped (published - fused) | {snap['snapshots_dropped']} |",
-        f"| sets published / received | {snap['updates_published']} / "
-        f"{snap['sets_received_by_monitor']} |",
-        f"| skipped (too few / backlog / stale) | {skipped.get('too_few_observed', '-')} / "
-        f"{skipped.get('backlog', '-')} / {skipped.get('stale', '-')} |",
-        f"| rejected messages / late | {sum(rejected.values()) if rejected else 0} / "
-        f"{snap['late_dropped']} |",
-        f"| lag world - fusion (steps): mean / max / slope per min | {_f(lag['mean'], '.2f')} / "
-        f"{_f(lag['max'], '.0f')} / {_f(lag['slope_steps_per_min'], '.3f')} |",
-        f"| fusion queue: max / slope per min | {_f(queue_['max'], '.0f')} / "
-        f"{_f(queue_['slope_per_min'], '.3f')} |",
-        "",
-        "| process | RSS start (MiB) | end | max | slope, 2nd half (MiB/min) | slope, whole "
-        "| CPU (% of a core) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    cpu = results["cpu_percent"]
-    for name, m in results["memory_mb"].items():
-        label = f"{name} (launcher + monitor, not judged)" if name == BENCH else name
-        lines.append(
-            f"| {label} | {_f(m['start'])} | {_f(m['end'])} | {_f(m['max'])} "
-            f"| {_f(m['slope_mb_per_min'], '.2f')} "
-            f"| {_f(m.get('slope_whole_window_mb_per_min'), '.2f')} | {_f(cpu.get(name), '.0f')} |"
-        )
-    lines += ["", "| target | bound | measured | met |", "|---|---:|---:|---|"]
-    for name, t in results["targets"].items():
-        lines.append(
-            f"| {name} | {t['op']} {t['target']:g} | {_f(t['measured'], '.3g')} "
-            f"| {'yes' if t['met'] else 'NO'} |"
-        )
-    return "\n".join(lines)
-
-
-def _json_default(value: object) -> object:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return str(value)
 
 
 # --------------------------------------------------------------------------------------
@@ -932,8 +411,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
+    jsonio.write_json(args.out, results)
     log.info("wrote %s (%.0f s)", args.out, results["elapsed_s"])
     for name, t in results["targets"].items():
         log.info(
@@ -941,7 +419,7 @@ def run(args: argparse.Namespace) -> int:
             name,
             t["op"],
             t["target"],
-            _f(t["measured"], ".4g"),
+            fmt(t["measured"], ".4g"),
             "met" if t["met"] else "NOT met",
         )
     sys.stdout.write(markdown(results) + "\n")

@@ -12,7 +12,7 @@ from swarm.wire import roles
 
 TOOLS: dict[str, tuple[str, str]] = {
     "demo": ("swarm.app.demo", "run the main demo end to end and write its figure"),
-    "up": ("swarm.app.launcher", "run a scenario (deploy/*.toml): start, supervise and stop it"),
+    "up": ("swarm.app.up", "run a scenario (deploy/*.toml): start, supervise and stop it"),
     "ps": ("swarm.app.ps", "list the live processes of the swarm (presence tokens)"),
     "certs": ("swarm.app.certs_cli", "TLS certificates and access rules of a secure deployment"),
     "signing": ("swarm.app.signing_keys", "MAVLink 2 signing key files: make one, check one"),

@@ -32,10 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.app import launcher
+    from swarm.app import up
 
     args.out.mkdir(parents=True, exist_ok=True)
-    up = argparse.Namespace(
+    up_args = argparse.Namespace(
         scenario=REPO_ROOT / SCENARIOS[args.scenario],
         duration=None,
         summary=args.out / f"demo_{args.scenario}_summary.json",
@@ -43,4 +43,4 @@ def run(args: argparse.Namespace) -> int:
         router=args.router,
         dry_run=False,
     )
-    return launcher.run(up)
+    return up.run(up_args)

@@ -1,28 +1,11 @@
 """The monitor of ``swarm up``: what the swarm published, and how good the fusion was.
 
-A zenoh client inside the launcher (:class:`Monitor`) records the world's truth, the
-observers' and gliders' messages (only which particles were seen at which time) and
-every CoherentSets the fusion publishes, with its receive time. At the end,
-:func:`fusion_summary` computes
-
-- ``latency_ms``: for each CoherentSets received, its receive time minus each source
-  stamp it lists (``source_stamps``: the publication time of the latest message of
-  that source that went into it), over all updates: p50, p95 and max in milliseconds.
-  Both clocks are the same machine's ``time.time()`` when everything runs on one host.
-- ``ari_vs_offline_truth``: the fusion's final labels against "offline truth" sets,
-  computed here from the world's full, noise-free truth: an OnlineCoherentSets with
-  the fusion's estimator parameters, fitted on the truth at every world step the
-  fusion saw (a step where observers and gliders together saw at least
-  ``min_observed`` particles; every recorded step up to the final sets' time if no
-  observation was recorded), restricted to the ids of the fusion's final sets that
-  are world particles (so gliders are left out), scored with the adjusted Rand index.
-  The first such step is the reference, as it is for the fusion.
-
-The bookkeeping (:class:`Recorder`) and the computations are plain functions of
-decoded messages, testable without zenoh; :class:`Monitor` is the thin wrapper that
-receives the bytes. Its callbacks only stamp and queue (a slow callback would stall
-the launcher's session); one worker thread decodes and records. Bad messages are
-counted by reason and logged, never raised.
+:class:`Monitor`, a zenoh client inside the launcher, hears the world's truth, every
+sensor role's messages (swarm.wire.roles), the fusion's sets and the boats' missions; its
+callbacks only stamp and queue, and one worker decodes into a :class:`Recorder` (bad
+messages are counted by reason, never raised). :func:`fusion_summary` then computes the
+fusion's latency and its ARI against offline-truth sets, from plain decoded messages,
+testable without zenoh. docs/launcher.md defines both figures.
 """
 
 from __future__ import annotations
@@ -39,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from swarm.wire import keys, schemas
+from swarm.wire import keys, roles, schemas
 
 if TYPE_CHECKING:
     import zenoh
@@ -98,6 +81,19 @@ class Recorder:
             self._sets = sets
             self._sets_count += 1
             self._sets_monotonic = time.monotonic()
+
+    def add(self, message: Any) -> None:
+        """Record a truth, a sensor's message or a mission status (by its type)."""
+        if isinstance(message, schemas.WorldTruth):
+            self.add_truth(message)
+        elif isinstance(message, schemas.ObservationBatch):
+            self.add_observation(message)
+        elif isinstance(message, schemas.GliderFix):
+            self.add_glider_fix(message)
+        elif isinstance(message, schemas.MissionStatus):
+            self.add_mission_status(message)
+        else:
+            raise TypeError(f"nothing to record of a {type(message).__name__}")
 
     def add_mission_status(self, status: schemas.MissionStatus) -> None:
         """Keep each boat's latest status (by its stamp; a final one is never replaced by
@@ -310,11 +306,11 @@ class Monitor:
     and records. ``close()`` undeclares, then records what is still queued.
     """
 
+    # (kind, key, message): a sensor's kind is its role's name (its traffic is counted so)
     _SUBSCRIPTIONS = (
         ("truth", keys.WORLD_TRUTH_KEY, schemas.WorldTruth),
         ("sets", keys.FUSION_SETS_KEY, schemas.CoherentSets),
-        ("observation", keys.ALL_OBSERVATIONS, schemas.ObservationBatch),
-        ("glider", keys.ALL_GLIDER_FIXES, schemas.GliderFix),
+        *((r.name, r.source.channel.wildcard(), r.source.message) for r in roles.sources()),
         ("mission", keys.ALL_MISSION_STATUS, schemas.MissionStatus),
     )
 
@@ -367,16 +363,10 @@ class Monitor:
             self.accepted[kind] += 1
             record = self.recorder
             try:
-                if kind == "truth":
-                    record.add_truth(message)
-                elif kind == "sets":
+                if kind == "sets":
                     record.add_sets(message, received)
-                elif kind == "observation":
-                    record.add_observation(message)
-                elif kind == "mission":
-                    record.add_mission_status(message)
                 else:
-                    record.add_glider_fix(message)
+                    record.add(message)
             except Exception:  # the monitor must outlive one odd message
                 self.rejected[f"{kind}: not recorded"] += 1
                 log.exception("monitor: cannot record a %s message", kind)

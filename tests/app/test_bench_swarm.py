@@ -12,6 +12,7 @@ import pytest
 from support import REPO_ROOT, swarm_command
 
 from swarm.app import bench_swarm as bm
+from swarm.app import bench_swarm_analysis as analysis
 from swarm.app import scenario as sc
 from swarm.app.bench import TARGETS as BENCH_TARGETS
 
@@ -27,10 +28,11 @@ def test_registered_as_a_bench_target():
 
 
 def test_slope_per_min_of_a_line():
+    slope = analysis.slope_per_min
     times = [0.0, 30.0, 60.0, 90.0]
-    assert bm.slope_per_min(times, [5.0 + 2.0 * t / 60.0 for t in times]) == pytest.approx(2.0)
-    assert bm.slope_per_min([1.0], [3.0]) is None
-    assert bm.slope_per_min([1.0, 1.0], [3.0, 4.0]) is None
+    assert slope(times, [5.0 + 2.0 * t / 60.0 for t in times]) == pytest.approx(2.0)
+    assert slope([1.0], [3.0]) is None
+    assert slope([1.0, 1.0], [3.0, 4.0]) is None
 
 
 @pytest.mark.parametrize(
@@ -66,13 +68,14 @@ def test_slope_per_min_of_a_line():
     ],
 )
 def test_parse_line(line, kind, expected):
-    parsed = bm.parse_line(line)
+    parsed = analysis.parse_line(line)
     assert parsed is not None and parsed[0] == kind
     assert expected.items() <= parsed[1].items()
 
 
 def test_parse_line_ignores_other_lines():
-    assert bm.parse_line("fusion ready (id fusion, 3 sets, window 5, min observed 10)") is None
+    line = "fusion ready (id fusion, 3 sets, window 5, min observed 10)"
+    assert analysis.parse_line(line) is None
 
 
 def test_output_tap_keeps_parsed_lines_and_forwards_everything():
@@ -87,12 +90,31 @@ def test_output_tap_keeps_parsed_lines_and_forwards_everything():
     assert (name, kind, data) == ("world", "world_stopped", {"published": 5})
 
 
+def test_key_classes_and_table_order_come_from_the_role_table():
+    assert analysis.KEY_CLASSES == {
+        "truth": "truth",
+        "observer": "observations",
+        "glider": "fixes",
+        "sets": "sets",
+    }
+    names = ["bench", "fusion", "glider/g1", "observer/sw", "world", "router", "observer/se"]
+    assert sorted(names, key=analysis.process_order) == [
+        "router",
+        "world",
+        "observer/se",
+        "observer/sw",
+        "glider/g1",
+        "fusion",
+        "bench",
+    ]
+
+
 def test_targets_follow_the_numbers():
-    bounds = {name: bound for name, (bound, _) in bm.TARGETS.items()}
+    bounds = {name: bound for name, (bound, _) in analysis.TARGETS.items()}
     measured = {name: bound * 0.5 for name, bound in bounds.items()}
     measured["memory_slope_mb_per_min"] = 10.0
     measured["lag_slope_steps_per_min"] = None
-    targets = bm.evaluate_targets(measured)
+    targets = analysis.evaluate_targets(measured)
     assert targets["latency_p95_beyond_update_ms"]["met"] is True
     assert targets["memory_slope_mb_per_min"]["met"] is False
     assert targets["lag_slope_steps_per_min"]["met"] is False  # not measured: not met
@@ -108,7 +130,7 @@ def test_bench_scenario_quick_sizes():
     full = bm.bench_scenario(base, bm.Settings(), "tcp/127.0.0.1:1234")
     assert full.world.particles == 20_000 and full.world.steps == 1300
     assert len(full.observers) == 4
-    assert 0.5 < bm.coverage(full) < 1.0  # overlapping, not covering everything
+    assert 0.5 < analysis.coverage(full) < 1.0  # overlapping, not covering everything
 
 
 def test_settings_are_checked():
@@ -130,7 +152,7 @@ def test_analyse_made_up_samples():
     settings = bm.Settings(seconds=20.0, warmup=4.0, sample_every=1.0)
     scenario = bm.bench_scenario(base, settings, "tcp/127.0.0.1:1234")
     samples = [
-        bm.Sample(
+        analysis.Sample(
             t=float(t),
             rss_mb={"router": 100.0, "fusion": 200.0 + 3.0 * t / 60.0, "bench": 50.0 + t},
             cpu_s={"router": 0.1 * t, "fusion": 0.5 * t},
@@ -141,8 +163,8 @@ def test_analyse_made_up_samples():
         )
         for t in range(21)
     ]
-    out = bm.analyse(
-        settings=settings,
+    out = analysis.analyse(
+        warmup=settings.warmup,
         scenario=scenario,
         samples=samples,
         events=[(100.5, "fusion", "fusion_status", {"backlog": 1})],
@@ -254,7 +276,7 @@ def test_quick_run_writes_consistent_results(tmp_path):
     assert r["backlog"]["unprocessed_at_exit"] >= 0
 
     # Targets: the flags follow the numbers
-    assert set(r["targets"]) == set(bm.TARGETS)
+    assert set(r["targets"]) == set(analysis.TARGETS)
     for name, t in r["targets"].items():
         assert _finite(t["measured"]), name
         assert t["met"] == (t["measured"] <= t["target"]), name
@@ -263,6 +285,6 @@ def test_quick_run_writes_consistent_results(tmp_path):
 
     # The markdown table on stdout (and nothing else there)
     assert done.stdout.lstrip().startswith("2,000 particles")
-    for name in bm.TARGETS:
+    for name in analysis.TARGETS:
         assert f"| {name} |" in done.stdout
     assert "| fusion |" in done.stdout and " | " not in done.stdout.splitlines()[0]

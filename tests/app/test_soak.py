@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from swarm.app import bench, soak
-from swarm.app.soak import SoakSettings, kill_schedule, memory_over_time, updates_lost
+from swarm.app.soak import SoakSettings, kill_schedule
+from swarm.app.soak_analysis import memory_over_time, updates_lost
 
 VICTIMS = ["fusion", "observer/sw", "observer/se", "glider/g1"]
 
@@ -26,6 +27,10 @@ def test_the_schedule_is_seeded_spaced_and_clear_of_the_start_and_end():
     assert {k.victim for k in a} == set(VICTIMS)
     assert all(0.5 <= k.down <= 3.0 for k in a)
     assert kill_schedule([], settings, np.random.default_rng(0)) == []
+
+
+def test_the_victims_are_the_sensor_roles_and_the_fusion():
+    assert soak.VICTIM_ROLES == ("observer", "glider", "fusion")
 
 
 def test_updates_lost_are_the_steps_without_sets_grouped_in_gaps():

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from swarm.app import launcher
+from swarm.app import up
 
 pytestmark = pytest.mark.integration
 
@@ -65,7 +65,7 @@ def test_tank_coherent_boat_arrives_and_unaware_boat_does_not(tmp_path, free_por
 
     summary_path = tmp_path / "summary.json"
     figure = tmp_path / "tank.png"
-    code = launcher.run(
+    code = up.run(
         argparse.Namespace(
             scenario=smaller_tank(tmp_path),
             duration=None,
