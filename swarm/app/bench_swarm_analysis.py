@@ -28,17 +28,11 @@ TARGETS: Mapping[str, tuple[float, str]] = {
 }
 
 
-def _plural(word: str) -> str:
-    if word.endswith("s"):
-        return word
-    return word + ("es" if word.endswith(("x", "sh", "ch")) else "s")
-
-
 # Monitor kinds (swarm.app.evaluation) -> key classes of the JSON: a sensor role's class is
-# named by the last chunk of its key, in the plural (observations, fixes).
+# its source's label (observations, fixes).
 KEY_CLASSES: Mapping[str, str] = {
     "truth": "truth",
-    **{r.name: _plural(r.source.channel.pattern.rsplit("/", 1)[-1]) for r in roles.sources()},
+    **{r.name: r.source.label for r in roles.sources() if r.source is not None},
     "sets": "sets",
 }
 BENCH = "bench"  # this process (the launcher and its monitor) in the memory table

@@ -26,6 +26,7 @@ class Source:
     history: keys.Channel
     message: type[schemas.ObservationBatch] | type[schemas.GliderFix]
     sender: str  # the field of ``message`` that holds the sensor's id
+    label: str  # what it publishes, in the plural, for tables and reports ("fixes")
 
     @classmethod
     def of(
@@ -49,7 +50,7 @@ class Source:
             f"`?after=<t>` -> {schema} replies",
         )  # fmt: skip
         sender = "observer" if message is schemas.ObservationBatch else "glider"
-        return cls(channel, history, message, sender)
+        return cls(channel, history, message, sender, label=f"{role} {suffix}")
 
 
 @dataclass(frozen=True)
@@ -73,9 +74,9 @@ class Role:
 
 
 OBSERVATIONS = Source(
-    keys.OBSERVATIONS, keys.OBSERVER_HISTORY, schemas.ObservationBatch, sender="observer"
+    keys.OBSERVATIONS, keys.OBSERVER_HISTORY, schemas.ObservationBatch, "observer", "observations"
 )
-GLIDER_FIXES = Source(keys.GLIDER_FIX, keys.GLIDER_HISTORY, schemas.GliderFix, sender="glider")
+GLIDER_FIXES = Source(keys.GLIDER_FIX, keys.GLIDER_HISTORY, schemas.GliderFix, "glider", "fixes")
 
 _ROLES = (
     Role(
