@@ -280,7 +280,9 @@ def set_path(obj: Any, path: Path, value: Any) -> None:
         else:
             del obj[path[-1]]
     else:
-        obj[path[-1]] = value
+        # A copy: the special values are shared between examples, and a later mutation
+        # inside this one must not change what hypothesis replays (FlakyStrategyDefinition).
+        obj[path[-1]] = copy.deepcopy(value)
 
 
 @st.composite

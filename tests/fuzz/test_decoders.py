@@ -5,7 +5,7 @@ Whatever bytes arrive, each decoder either returns a message that passes its own
 accepts makes the next stage fail; a payload that declares a huge array allocates
 nothing; and valid input afterwards is still handled correctly. Decoders fuzzed:
 
-- every message of swarm/schemas.py (``Message.from_bytes``, ``schemas.decode``);
+- every message of swarm/wire/schemas.py (``Message.from_bytes``, ``schemas.decode``);
 - the fusion's boundary checks (``decode_observations``, ``decode_glider_fix``: key and
   payload) and its SnapshotAssembler (duplicated, out-of-order, wild times);
 - the simulated observer and glider on any truth that decodes;
