@@ -89,11 +89,7 @@ def glider_particle_id(glider_id: str) -> int:
     particle id and fits the schemas' int64 ids. Two glider ids collide with probability
     about 1e-19 per pair.
     """
-    keys.validate_id(glider_id, "glider id")
-    digest = hashlib.blake2b(
-        glider_id.encode("utf-8"), digest_size=8, person=b"flowswarm glider"
-    ).digest()
-    return GLIDER_ID_BASE + int.from_bytes(digest, "big") % _GLIDER_ID_SPAN
+    return _hashed_particle_id(keys.validate_id(glider_id, "glider id"))
 
 
 def fix_particle_id(source: str) -> int:
@@ -101,7 +97,14 @@ def fix_particle_id(source: str) -> int:
     glider's is ``glider_particle_id(id)``; another role's hashes its whole name the same
     way (a glider id holds no "/", so the two never meet)."""
     role, _, sensor = source.partition("/")
-    return glider_particle_id(sensor if role == "glider" else source)
+    keys.validate_id(role, "role")
+    keys.validate_id(sensor, f"{role} id")
+    return _hashed_particle_id(sensor if role == "glider" else source)
+
+
+def _hashed_particle_id(text: str) -> int:
+    digest = hashlib.blake2b(text.encode("utf-8"), digest_size=8, person=b"flowswarm glider")
+    return GLIDER_ID_BASE + int.from_bytes(digest.digest(), "big") % _GLIDER_ID_SPAN
 
 
 def source_name(message: ObservationBatch | GliderFix) -> str:

@@ -103,6 +103,55 @@ def glider_fix(
     )
 
 
+class Drift:
+    """Being carried by the flow on the world's simulated clock, zenoh-free.
+
+    ``to(t, world_step)`` moves the true position to the truth's time ``t`` and returns it
+    (None for a stale truth): the first truth sets the clock at ``start``; a gap is
+    integrated in sub-steps no longer than the shortest step seen, so a missed truth costs
+    no accuracy; a truth of step 0 after later steps is a restarted world, back to the start.
+    """
+
+    def __init__(self, name: str, flow: flows.Flow, start: Sequence[float]):
+        self.name = name
+        self.flow = flow
+        self.start = flow.wrap(_point(start, "start"))[0]
+        self.position = self.start.copy()
+        self.t: float | None = None
+        self.last_step: int | None = None
+        self.min_dt: float | None = None
+
+    def outside_domain(self) -> bool:
+        """True if the start lies outside the flow's bounds along a non-periodic axis."""
+        for axis, period in enumerate(self.flow.period):
+            lo, hi = self.flow.bounds[axis]
+            if period is None and not lo <= self.start[axis] <= hi:
+                return True
+        return False
+
+    def skip_reason(self, t: float, world_step: int) -> str | None:
+        """Why a truth at (t, world_step) would move nothing ("stale"), or None."""
+        if self.t is None or t > self.t:
+            return None
+        if world_step == 0 and self.last_step:  # the world restarted
+            return None
+        return "stale"
+
+    def to(self, t: float, world_step: int) -> np.ndarray | None:
+        if self.skip_reason(t, world_step) is not None:
+            return None
+        if self.t is None or t <= self.t:  # first truth, or a restarted world
+            if self.t is not None:
+                log.info("%s: the world restarted, back to the start", self.name)
+            self.position = self.start.copy()
+        else:
+            dt = t - self.t
+            self.min_dt = dt if self.min_dt is None else min(self.min_dt, dt)
+            self.position = advance_glider(self.position, self.flow, self.t, dt, self.min_dt)
+        self.t, self.last_step = t, world_step
+        return self.position
+
+
 class Glider:
     """A glider's logic, zenoh-free: ``step(t, world_step)`` is the fix to publish, or None.
 
@@ -120,56 +169,51 @@ class Glider:
         velocity_noise: float | None = None,
     ):
         self.glider_id = keys.validate_id(glider_id, "glider id")
+        self.drift = Drift(f"glider {glider_id}", flow, start)
         self.flow = flow
-        self.start = flow.wrap(_point(start, "start"))[0]
+        self.start = self.drift.start
         self.rng = rng
         self.noise = noise
         self.velocity_noise = noise if velocity_noise is None else velocity_noise
         for name, value in (("noise", self.noise), ("velocity noise", self.velocity_noise)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a non-negative number, got {value}")
-        self.position = self.start.copy()
-        self.t: float | None = None
-        self.last_step: int | None = None
-        self.min_dt: float | None = None
         self.seq = 0
 
+    @property
+    def position(self) -> np.ndarray:
+        return self.drift.position
+
+    @property
+    def t(self) -> float | None:
+        return self.drift.t
+
+    @property
+    def last_step(self) -> int | None:
+        return self.drift.last_step
+
+    @property
+    def min_dt(self) -> float | None:
+        return self.drift.min_dt
+
     def outside_domain(self) -> bool:
-        """True if the start lies outside the flow's bounds along a non-periodic axis."""
-        for axis, period in enumerate(self.flow.period):
-            lo, hi = self.flow.bounds[axis]
-            if period is None and not lo <= self.start[axis] <= hi:
-                return True
-        return False
+        return self.drift.outside_domain()
 
     def skip_reason(self, t: float, world_step: int) -> str | None:
-        """Why a truth at (t, world_step) would give no fix ("stale"), or None."""
-        if self.t is None or t > self.t:
-            return None
-        if world_step == 0 and self.last_step:  # the world restarted
-            return None
-        return "stale"
+        return self.drift.skip_reason(t, world_step)
 
     def step(
         self, t: float, world_step: int, stamp: float | None = None
     ) -> schemas.GliderFix | None:
         """Advance to the truth's time ``t`` and return the fix there (None if stale)."""
-        if self.skip_reason(t, world_step) is not None:
+        position = self.drift.to(t, world_step)
+        if position is None:
             return None
-        if self.t is None or t <= self.t:  # first truth, or a restarted world
-            if self.t is not None:
-                log.info("glider %s: the world restarted, back to the start", self.glider_id)
-            self.position = self.start.copy()
-        else:
-            dt = t - self.t
-            self.min_dt = dt if self.min_dt is None else min(self.min_dt, dt)
-            self.position = advance_glider(self.position, self.flow, self.t, dt, self.min_dt)
-        self.t, self.last_step = t, world_step
         fix = glider_fix(
             self.glider_id,
             self.seq,
             t,
-            self.position,
+            position,
             self.flow,
             self.rng,
             self.noise,

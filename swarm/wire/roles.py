@@ -102,10 +102,17 @@ _ROLES = (
     ),
     Role(
         "glider",
-        "drifter carried by the flow: position and velocity fixes",
+        "underwater glider carried by the flow: position and sampled flow velocity fixes",
         command="glider",
         module="robots.glider",
         source=GLIDER_FIXES,
+    ),
+    Role(
+        "drifter",
+        "surface drifter buoy carried by the flow: GPS position fixes",
+        command="drifter",
+        module="robots.drifter",
+        source=Source.of("drifter", "fix", schemas.GliderFix, "one drifter buoy's GPS position"),
     ),
     Role(
         "boat",

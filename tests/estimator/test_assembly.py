@@ -83,6 +83,18 @@ def test_glider_particle_id_refuses_what_is_not_an_id(bad):
         glider_particle_id(bad)
 
 
+def test_other_fix_roles_get_their_own_particle_ids():
+    """A fix role added to the role table (the drifter) hashes its whole source name: no
+    clash with a glider of the same id, and a glider keeps the id it always had."""
+    from estimator.assembly import fix_particle_id
+
+    assert fix_particle_id("glider/g1") == glider_particle_id("g1")
+    drifter = fix_particle_id("drifter/g1")
+    assert drifter != glider_particle_id("g1") and drifter >= GLIDER_ID_BASE
+    with pytest.raises(keys.KeyExprError):
+        fix_particle_id("drifter/a b")
+
+
 def test_source_names():
     assert source_name(batch("o1", 0.0, [1])) == "observer/o1"
     assert source_name(fix("g1", 0.0)) == "glider/g1"
