@@ -123,7 +123,7 @@ def test_every_channel_is_a_valid_zenoh_key_and_in_the_readme_table():
     assert table in (REPO_ROOT / "README.md").read_text(), "README's key table is stale"
     lines = table.strip().splitlines()
     assert lines[0].startswith("| Key | What | Published by | Subscribed by | Schema |")
-    assert len(lines) == 2 + len(keys.CHANNELS)
-    for channel in keys.CHANNELS:
+    assert len(lines) == 2 + len(roles.channels()) >= 2 + len(keys.CHANNELS)
+    for channel in roles.channels():
         zenoh.KeyExpr(channel.wildcard())
         assert f"`{channel.pattern.replace('{', '<').replace('}', '>')}`" in table
