@@ -29,6 +29,6 @@ def number_in(name: str, value, low: float, high: float) -> float:
 
 
 def positive_int(name: str, value) -> int:
-    if not (isinstance(value, Integral) and not isinstance(value, bool) and value >= 1):
+    if not (isinstance(value, Integral) and not isinstance(value, bool) and int(value) >= 1):
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return int(value)

@@ -69,6 +69,10 @@ class PolynomialKernel:
         return (a @ b.T + self.coef0) ** self.degree
 
 
+Kernel = GaussianKernel | PolynomialKernel
+"""What the solvers need of a kernel: ``gram(a, b)``, the (len(a), len(b)) matrix."""
+
+
 def make_kernel(
     name: str,
     *,
@@ -77,7 +81,7 @@ def make_kernel(
     coef0: float,
     period: tuple[float | None, ...] | None,
     n_dims: int,
-) -> GaussianKernel | PolynomialKernel:
+) -> Kernel:
     """Build a kernel from the estimator's parameters, checking each one by name."""
     if name == "gaussian":
         sigma = positive_number("sigma", sigma)

@@ -362,17 +362,20 @@ class OnlineCoherentSets(BaseEstimator):
         reference.flags.writeable = False
         # Independent streams, so that both solvers cluster with the same random numbers.
         rng_landmarks, rng_kmeans = np.random.default_rng(self.random_state).spawn(2)
-        common = dict(eps=float(self.eps), scale_eps=bool(self.scale_eps), centre=bool(self.centre))
+        eps, scale_eps, centre = float(self.eps), bool(self.scale_eps), bool(self.centre)
+        solver: ExactSolver | NystromSolver
         if self.solver == "exact":
-            solver = ExactSolver(kernel, reference, **common)
+            solver = ExactSolver(kernel, reference, eps=eps, scale_eps=scale_eps, centre=centre)
         else:
             solver = NystromSolver(
                 kernel,
                 reference,
+                eps=eps,
+                scale_eps=scale_eps,
+                centre=centre,
                 n_features=self.n_features,
                 rng=rng_landmarks,
                 landmark_order=landmark_order,
-                **common,
             )
         self.reference_ = reference
         self.n_eigenvectors_ = n_eig

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from estimator.kernels import Kernel
+
 SOLVERS = ("nystrom", "exact")
 
 # Landmark Gram eigenvalues below this fraction of the largest are dropped: they carry
@@ -52,7 +54,9 @@ def _top_k(eigenvalues: np.ndarray, vectors: np.ndarray, k: int) -> tuple[np.nda
 class ExactSolver:
     """The dense formulas of the paper: n x n matrices, the reference implementation."""
 
-    def __init__(self, kernel, reference: np.ndarray, *, eps: float, scale_eps: bool, centre: bool):
+    def __init__(
+        self, kernel: Kernel, reference: np.ndarray, *, eps: float, scale_eps: bool, centre: bool
+    ):
         self.kernel = kernel
         self.reference = reference
         self.eps = eps
@@ -116,12 +120,12 @@ class NystromMap:
     """phi(x) = k(x, Z) R, with R = U Lambda^-1/2 from the landmark Gram K_ZZ = U Lambda U^T,
     so that phi(a) . phi(b) approximates k(a, b) (exactly when a, b are landmarks)."""
 
-    kernel: object
+    kernel: Kernel
     landmarks: np.ndarray
     projection: np.ndarray
 
     @classmethod
-    def build(cls, kernel, landmarks: np.ndarray) -> NystromMap:
+    def build(cls, kernel: Kernel, landmarks: np.ndarray) -> NystromMap:
         eigenvalues, vectors = np.linalg.eigh(kernel.gram(landmarks, landmarks))
         keep = eigenvalues > _RELATIVE_RANK_TOL * max(eigenvalues[-1], 0.0)
         if not keep.any():
@@ -148,7 +152,7 @@ class NystromSolver:
 
     def __init__(
         self,
-        kernel,
+        kernel: Kernel,
         reference: np.ndarray,
         *,
         eps: float,

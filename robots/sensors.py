@@ -58,8 +58,6 @@ def sensor_rng(sensor_id: str, seed: int | None) -> np.random.Generator:
     return np.random.default_rng([zlib.crc32(sensor_id.encode()), 0 if seed is None else seed])
 
 
-
-
 def add_history_arguments(parser: argparse.ArgumentParser, what: str) -> None:
     """``--history N`` and ``--history-mb MB``: the bound of the sensor's history."""
     parser.add_argument(

@@ -14,7 +14,6 @@ in full ("SetsReply.sets.labels"). Size caps are callables, read when checked.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
@@ -521,25 +520,34 @@ def wire(kind: Kind, **options: Any) -> Any:
     return dataclasses.field(metadata={_KIND: kind}, **options)
 
 
-@functools.cache
+# Per record class, computed once (the dataclass's fields exist only after its decorator).
+_KINDS: dict[type, tuple[tuple[str, Kind], ...]] = {}
+_ENCODERS: dict[type, tuple[tuple[str, Callable[[Any], Any] | None], ...]] = {}
+
+
 def kinds_of(cls: type) -> tuple[tuple[str, Kind], ...]:
     """(field name, kind) of every field of the record class ``cls``, in declaration order."""
-    out = []
-    for f in dataclasses.fields(cls):
-        if _KIND not in f.metadata:
-            raise TypeError(f"{cls.__name__}.{f.name} is not declared with wire(kind)")
-        out.append((f.name, f.metadata[_KIND]))
-    return tuple(out)
+    kinds = _KINDS.get(cls)
+    if kinds is None:
+        out = []
+        for f in dataclasses.fields(cls):
+            if _KIND not in f.metadata:
+                raise TypeError(f"{cls.__name__}.{f.name} is not declared with wire(kind)")
+            out.append((f.name, f.metadata[_KIND]))
+        kinds = _KINDS[cls] = tuple(out)
+    return kinds
 
 
-@functools.cache
 def _encoders(cls: type) -> tuple[tuple[str, Callable[[Any], Any] | None], ...]:
     """(field name, its kind's encode) of ``cls``; None where a value is written as it is
     (the scalars): skipping that call halves the encoding time of a small message."""
-    return tuple(
-        (key, None if type(kind).encode is Kind.encode else kind.encode)
-        for key, kind in kinds_of(cls)
-    )
+    encoders = _ENCODERS.get(cls)
+    if encoders is None:
+        encoders = _ENCODERS[cls] = tuple(
+            (key, None if type(kind).encode is Kind.encode else kind.encode)
+            for key, kind in kinds_of(cls)
+        )
+    return encoders
 
 
 class Record:

@@ -337,4 +337,3 @@ def key_table_markdown(channels: tuple[Channel, ...] = CHANNELS) -> str:
             f"| {channel.schema} |"
         )
     return "\n".join(rows) + "\n"
-

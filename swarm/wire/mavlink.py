@@ -21,6 +21,7 @@ import math
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,10 +43,14 @@ __all__ = [
     "mavutil",
 ]
 
-mavlink = mavutil.mavlink
-"""The dialect module (message classes and enums), MAVLink 2."""
+if TYPE_CHECKING:  # the type checker reads the default dialect; at run time it is chosen
+    from pymavlink.dialects.v20 import common as mavlink
+    from pymavlink.dialects.v20.common import MAVLink_message as Message
+else:
+    mavlink = mavutil.mavlink
+    """The dialect module (message classes and enums), MAVLink 2."""
 
-Message = mavlink.MAVLink_message
+    Message = mavlink.MAVLink_message
 
 # Frames whose x/y are latitude/longitude (degrees; x 1e7 in MISSION_ITEM_INT). 3 is
 # MAV_FRAME_GLOBAL_RELATIVE_ALT, 6 the deprecated GLOBAL_RELATIVE_ALT_INT that older
@@ -226,19 +231,19 @@ class MissionItem:
     def from_message(cls, msg: Message) -> MissionItem:
         """From MISSION_ITEM_INT (x/y unscaled) or MISSION_ITEM; float32 fields are read
         as the shortest decimal they stand for (``from_float32``)."""
-        kind = msg.get_type()
-        if kind == "MISSION_ITEM_INT":
+        if isinstance(msg, mavlink.MAVLink_mission_item_int_message):
             scale = _scale(msg.frame)
             x, y = msg.x / scale, msg.y / scale
-        elif kind == "MISSION_ITEM":
+        elif isinstance(msg, mavlink.MAVLink_mission_item_message):
             x, y = from_float32(msg.x), from_float32(msg.y)
         else:
-            raise ValueError(f"not a mission item: {kind}")
+            raise ValueError(f"not a mission item: {msg.get_type()}")
+        p1, p2, p3, p4 = (from_float32(p) for p in (msg.param1, msg.param2, msg.param3, msg.param4))
         return cls(
             seq=msg.seq,
             frame=msg.frame,
             command=msg.command,
-            params=tuple(from_float32(p) for p in (msg.param1, msg.param2, msg.param3, msg.param4)),
+            params=(p1, p2, p3, p4),
             x=x,
             y=y,
             z=from_float32(msg.z),

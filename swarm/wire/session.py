@@ -42,7 +42,7 @@ def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
     except Exception as exc:  # zenoh.ZError, with the reason in its text
         raise SessionError(f"cannot open zenoh session ({described}): {exc}") from None
     log.debug("session %s open (%s)", session.info.zid(), described)
-    listener = None
+    listener: Any = None
     try:
         listener = watch_routers(session)
     except Exception as exc:  # an older zenoh without transport events: only less logging

@@ -208,7 +208,7 @@ class _ClockedSigning(mavlink.MAVLinkSigning):
         self._timestamp = 0
         super().__init__()
 
-    @property  # type: ignore[override]
+    @property
     def timestamp(self) -> int:
         return max(self._timestamp, timestamp_now(self._clock))
 

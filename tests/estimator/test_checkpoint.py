@@ -406,6 +406,7 @@ def test_the_replay_assembles_the_history_by_world_time_as_the_live_run_did(gyre
     checkpoint = ck.decode(ck.encode(fuser.checkpoint(whole[3])))
     service = FusionService(None, Fuser(make()), SnapshotAssembler(min_observed=10))
     service.resume_from(checkpoint, checkpoint.build_estimator())
+
     # History: a's up to step 8, b's up to step 6 (it answered first); then live: b's
     # steps 6 (already in its history), 7 and 8.
     def sourced(messages):

@@ -123,6 +123,7 @@ def mavlink_examples() -> dict[str, bytes]:
     """name -> MAVLink 2 frames as our Codec encodes them (mission items, acks, telemetry)."""
     from swarm.wire.links import Codec
     from swarm.wire.mavlink import MissionItem, mavlink
+
     codec = Codec(system=1, component=1)
     waypoint = MissionItem(
         seq=1,
