@@ -30,7 +30,7 @@ def test_the_schedule_is_seeded_spaced_and_clear_of_the_start_and_end():
 
 
 def test_the_victims_are_the_sensor_roles_and_the_fusion():
-    assert soak.VICTIM_ROLES == ("observer", "glider", "fusion")
+    assert soak.VICTIM_ROLES == ("observer", "glider", "drifter", "fusion")
 
 
 def test_updates_lost_are_the_steps_without_sets_grouped_in_gaps():
