@@ -35,6 +35,7 @@ class Source:
         suffix: str,
         message: type[schemas.ObservationBatch] | type[schemas.GliderFix],
         what: str,
+        label: str,
     ) -> Source:
         """A new sensor role's source: ``message``s on ``fleet/<role>/<id>/<suffix>`` and its
         history on ``fleet/<role>/<id>/history`` (the built-in roles' keys have this shape)."""
@@ -50,7 +51,7 @@ class Source:
             f"`?after=<t>` -> {schema} replies",
         )  # fmt: skip
         sender = "observer" if message is schemas.ObservationBatch else "glider"
-        return cls(channel, history, message, sender, label=f"{role} {suffix}")
+        return cls(channel, history, message, sender, label)
 
 
 @dataclass(frozen=True)
@@ -112,7 +113,9 @@ _ROLES = (
         "surface drifter buoy carried by the flow: GPS position fixes",
         command="drifter",
         module="robots.drifter",
-        source=Source.of("drifter", "fix", schemas.GliderFix, "one drifter buoy's GPS position"),
+        source=Source.of(
+            "drifter", "fix", schemas.GliderFix, "one drifter buoy's GPS position", "drifter fixes"
+        ),
     ),
     Role(
         "boat",

@@ -95,7 +95,7 @@ def test_key_classes_and_table_order_come_from_the_role_table():
         "truth": "truth",
         "observer": "observations",
         "glider": "fixes",
-        "drifter": "drifter fix",
+        "drifter": "drifter fixes",
         "sets": "sets",
     }
     names = ["bench", "fusion", "glider/g1", "observer/sw", "world", "router", "observer/se"]

@@ -52,7 +52,7 @@ def test_the_fusion_the_key_table_and_the_benchmarks_know_it():
     table = roles.key_table_markdown()
     assert "`fleet/drifter/<id>/fix`" in table and "`fleet/drifter/<id>/history`" in table
     assert "drifter" in soak.VICTIM_ROLES
-    assert KEY_CLASSES["drifter"] == "drifter fix"
+    assert KEY_CLASSES["drifter"] == "drifter fixes"
     line = (
         "drifter d1 stopped: 12 fixes published, 20 truths received (0 superseded), "
         "rejected {}; 3 dropped by the uplink"
