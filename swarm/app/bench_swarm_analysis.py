@@ -168,6 +168,8 @@ def traffic_summary(
     for kind, name in KEY_CLASSES.items():
         total = (final or {}).get(kind) or (last.traffic.get(kind) if last else None) or {}
         messages, nbytes = int(total.get("messages", 0)), int(total.get("bytes", 0))
+        if messages == 0 and kind not in ("truth", "sets"):
+            continue  # a sensor role the scenario does not run
         row: dict[str, Any] = {
             "messages": messages,
             "bytes": nbytes,

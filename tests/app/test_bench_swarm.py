@@ -235,8 +235,7 @@ def test_quick_run_writes_consistent_results(tmp_path):
     assert lat["p95_beyond_update"] == pytest.approx(lat["steady"]["p95"] - lat["update_ms"]["p50"])
 
     # Traffic
-    assert set(r["traffic"]) == set(analysis.KEY_CLASSES.values())  # every class, 0 or not
-    assert {"truth", "observations", "fixes", "sets"} <= set(r["traffic"])
+    assert set(r["traffic"]) == {"truth", "observations", "fixes", "sets"}  # no drifter here
     for name, row in r["traffic"].items():
         assert row["messages"] > 0 and row["bytes"] >= row["messages"], name
         assert _finite(row["messages_per_s"]) and row["messages_per_s"] > 0, name
