@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from swarm.wire.links import Codec, connect
 from swarm.wire.mavlink import Message, mavlink
+from swarm.wire.session import undeclare
 from swarm.wire.signing import SigningKey, Verifier
 
 if TYPE_CHECKING:
@@ -155,8 +156,4 @@ class ZenohLink:
         return self._pending.pop(0)
 
     def close(self) -> None:
-        for entity in (self._subscriber, self._publisher):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # the session may be closed already
-                log.debug("zenoh link undeclare: %s", exc)
+        undeclare(self._subscriber, self._publisher)

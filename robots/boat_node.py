@@ -34,6 +34,7 @@ from robots.mission_runner import GeoOrigin
 from swarm.wire import keys
 from swarm.wire.links import Codec, connect
 from swarm.wire.mavlink import Message, default_system_id, mavlink
+from swarm.wire.session import undeclare
 from swarm.wire.signing import load_key
 
 if TYPE_CHECKING:
@@ -174,11 +175,7 @@ class ZenohPort:
             log.debug("zenoh: send failed: %s", exc)
 
     def close(self) -> None:
-        for entity in (self._subscriber, self._publisher):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # the session may be closed already
-                log.debug("zenoh port undeclare: %s", exc)
+        undeclare(self._subscriber, self._publisher)
         os.close(self._wake_read)
         os.close(self._wake_write)
 

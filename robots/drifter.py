@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from robots import flows
-from robots.flows import FLOW_NAMES, make_flow
-from robots.glider import Drift
+from robots.flows import make_flow
+from robots.glider import Drift, add_drift_arguments
 from robots.sensors import add_history_arguments, history_from_args, sensor_rng, serve_sensor
 from swarm.wire import keys, roles, schemas
 from swarm.wire.history import History
@@ -99,21 +99,13 @@ class Drifter:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.wire.config import add_zenoh_arguments
 
-    parser.add_argument("--id", required=True, help="drifter id (one key chunk)")
-    parser.add_argument("--flow", required=True, choices=FLOW_NAMES, help="flow model")
-    parser.add_argument(
-        "--start", type=float, nargs=2, required=True, metavar=("X", "Y"), help="start position"
-    )
-    parser.add_argument(
-        "--noise", type=float, default=0.0, metavar="SIGMA", help="GPS noise std (default 0)"
-    )
+    add_drift_arguments(parser, "drifter")
     parser.add_argument(
         "--every", type=int, default=1, metavar="K", help="report every K-th world step (1)"
     )
     parser.add_argument(
         "--dropout", type=float, default=0.0, metavar="P", help="fixes the uplink drops (0)"
     )
-    parser.add_argument("--seed", type=int, help="seed (with the id; default: from the id)")
     add_history_arguments(parser, "fixes")
     add_zenoh_arguments(parser)
 

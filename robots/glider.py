@@ -152,6 +152,22 @@ class Drift:
         return self.position
 
 
+def add_drift_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--id``, ``--flow``, ``--start``, ``--noise`` and ``--seed``: what every sensor that
+    drifts with the flow takes (a glider, a drifter buoy)."""
+    parser.add_argument("--id", required=True, help=f"{what} id (one key chunk)")
+    parser.add_argument("--flow", required=True, choices=FLOW_NAMES, help="flow model")
+    parser.add_argument(
+        "--start", type=float, nargs=2, required=True, metavar=("X", "Y"), help="start position"
+    )
+    parser.add_argument(
+        "--noise", type=float, default=0.0, metavar="SIGMA", help="position noise std (default 0)"
+    )
+    parser.add_argument(
+        "--seed", type=int, help="seed (with the id; default: derived from the id alone)"
+    )
+
+
 class Glider:
     """A glider's logic, zenoh-free: ``step(t, world_step)`` is the fix to publish, or None.
 
@@ -231,22 +247,12 @@ class Glider:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.wire.config import add_zenoh_arguments
 
-    parser.add_argument("--id", required=True, help="glider id (one key chunk)")
-    parser.add_argument("--flow", required=True, choices=FLOW_NAMES, help="flow model")
-    parser.add_argument(
-        "--start", type=float, nargs=2, required=True, metavar=("X", "Y"), help="start position"
-    )
-    parser.add_argument(
-        "--noise", type=float, default=0.0, metavar="SIGMA", help="position noise std (default 0)"
-    )
+    add_drift_arguments(parser, "glider")
     parser.add_argument(
         "--velocity-noise",
         type=float,
         metavar="SIGMA",
         help="velocity noise std (default: --noise)",
-    )
-    parser.add_argument(
-        "--seed", type=int, help="seed (with the id; default: derived from the id alone)"
     )
     add_history_arguments(parser, "fixes")
     add_zenoh_arguments(parser)

@@ -44,6 +44,7 @@ from swarm.wire import keys, schemas
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence
 from swarm.wire.rejects import RejectCounter
+from swarm.wire.session import undeclare
 
 log = logging.getLogger(__name__)
 
@@ -142,11 +143,7 @@ class CrowdService:
         self._token = declare_presence(session, ROLE, self.process_id)
 
     def close(self) -> None:
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # already gone with the session
-                log.debug("undeclare: %s", exc)
+        undeclare(*reversed(self._declared))
         self._declared.clear()
         if self._watcher is not None:
             self._watcher.close()
@@ -155,12 +152,7 @@ class CrowdService:
             self._thread.join(timeout=30.0)
             if self._thread.is_alive():
                 log.error("the crowd thread did not stop")
-        for entity in (self._token, self._publisher):
-            if entity is not None:
-                try:
-                    entity.undeclare()
-                except Exception as exc:
-                    log.debug("undeclare: %s", exc)
+        undeclare(self._token, self._publisher)
 
     # ------------------------------------------------------------------ callbacks
 

@@ -36,6 +36,7 @@ from swarm.wire.presence import PresenceWatcher, declare_presence, live_processe
 from swarm.wire.queries import QueryWorker
 from swarm.wire.rejects import RejectCounter
 from swarm.wire.schemas import SchemaError, SetsQuery
+from swarm.wire.session import undeclare
 
 log = logging.getLogger(__name__)
 
@@ -201,11 +202,7 @@ class FusionService:
         return answer.messages
 
     def close(self) -> None:
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception as exc:  # already gone with the session
-                log.debug("undeclare: %s", exc)
+        undeclare(*reversed(self._declared))
         self._declared.clear()
         if self._watcher is not None:
             self._watcher.close()
@@ -232,14 +229,8 @@ class FusionService:
                 except ValueError as exc:
                     log.error("no checkpoint at exit: %s", exc)
             self.checkpoints.close(final)
-        for name in ("_token", "_publisher"):
-            entity = getattr(self, name)
-            if entity is not None:
-                try:
-                    entity.undeclare()
-                except Exception as exc:
-                    log.debug("%s undeclare: %s", name, exc)
-                setattr(self, name, None)
+        undeclare(self._token, self._publisher)
+        self._token = self._publisher = None
 
     # ------------------------------------------------------------------ zenoh callbacks
 

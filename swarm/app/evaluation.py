@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from swarm.wire import keys, roles, schemas
+from swarm.wire.session import undeclare
 
 if TYPE_CHECKING:
     import zenoh
@@ -379,11 +380,7 @@ class Monitor:
 
     def close(self, timeout: float = 30.0) -> None:
         """Stop listening and finish recording what has arrived."""
-        for subscriber in self._subscribers:
-            try:
-                subscriber.undeclare()
-            except Exception as exc:  # the session may be closed already
-                log.debug("monitor undeclare: %s", exc)
+        undeclare(*self._subscribers)
         self._subscribers = []
         self._queue.put(None)
         self._worker.join(timeout)

@@ -18,6 +18,7 @@ from typing import Any
 import msgpack
 
 from swarm.wire import keys, roles
+from swarm.wire.session import undeclare
 
 log = logging.getLogger(__name__)
 
@@ -104,10 +105,6 @@ class Heard:
             return next((at for at, t in rows if at > since and t > world_t), None)
 
     def close(self) -> None:
-        for subscriber in self._subscribers:
-            try:
-                subscriber.undeclare()
-            except Exception as exc:
-                log.debug("soak monitor undeclare: %s", exc)
+        undeclare(*self._subscribers)
         self._queue.put(None)
         self._worker.join(30.0)

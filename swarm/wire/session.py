@@ -195,3 +195,15 @@ class StatusLogger:
         if line != self._last:
             self._logger.info("%s", line)
             self._last = line
+
+
+def undeclare(*entities: Any) -> None:
+    """Undeclare zenoh entities (publishers, subscribers, queryables, tokens) in order,
+    skipping None; one that fails (its session already closed) is logged, not raised."""
+    for entity in entities:
+        if entity is None:
+            continue
+        try:
+            entity.undeclare()
+        except Exception as exc:  # the session may be closed already
+            log.debug("undeclare %s: %s", type(entity).__name__, exc)
