@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from estimator.crowd import CrowdMonitor
-from estimator.crowd_cli import add_protocol_arguments, settings_from_args
+from estimator.crowd.cli import add_protocol_arguments, settings_from_args
 from estimator.services.crowd_live import CrowdService, estimate_dict
 from swarm.wire import keys
 from swarm.wire.config import ConfigError, add_zenoh_arguments, zenoh_config

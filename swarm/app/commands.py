@@ -21,7 +21,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "table1": ("estimator.table1", "reproduce Table I of the paper (double gyre, Bickley jet)"),
     "bench": ("swarm.app.bench", "benchmarks (estimator, ...): measured figures as JSON"),
     "navigate": ("swarm.app.navigate", "benchmark flow-aware missions against baselines (JSON)"),
-    "crowd": ("estimator.crowd_cli", "coherent sets and regions of a pedestrian sequence (JSON)"),
+    "crowd": ("estimator.crowd.cli", "coherent sets and regions of a pedestrian sequence (JSON)"),
 }
 
 

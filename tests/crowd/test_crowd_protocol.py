@@ -22,7 +22,7 @@ from estimator.crowd import (
     online_estimates,
     sequence_window,
 )
-from estimator.regions import KINDS
+from estimator.crowd.regions import KINDS
 from swarm.wire.pedestrians import load_sequence
 
 from .synthetic import three_streams, write_sequence

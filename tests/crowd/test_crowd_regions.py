@@ -1,4 +1,4 @@
-"""Regions of interest (estimator.regions): polygons, and the kind of each set."""
+"""Regions of interest (estimator.crowd.regions): polygons, and the kind of each set."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from estimator.crowd import BinAccumulator, CrowdSettings
-from estimator.regions import (
+from estimator.crowd.regions import (
     KINDS,
     convex_polygon,
     distance_to_polygon,

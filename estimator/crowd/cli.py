@@ -35,10 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from .crowd import (
+from estimator.crowd import (
     AGGREGATES,
     FILLS,
-    SOLVERS,
     CrowdEstimate,
     CrowdFit,
     CrowdSettings,
@@ -49,7 +48,8 @@ from .crowd import (
     scene_hull,
     sequence_window,
 )
-from .regions import KINDS, Region, distance_to_polygon, infer_regions
+from estimator.crowd.regions import KINDS, Region, distance_to_polygon, infer_regions
+from estimator.solvers import SOLVERS
 
 log = logging.getLogger(__name__)
 
