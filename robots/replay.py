@@ -1,26 +1,14 @@
-"""`swarm replay`: an aerial observer that replays a recorded pedestrian sequence.
+"""`swarm replay`: an aerial observer that replays a recording over zenoh, in its own time.
 
-It reads a sequence folder in the ETH/BIWI format (swarm.wire.pedestrians) and publishes
-each annotated frame as an ObservationBatch on ``fleet/observer/<id>/observations``, in
-frame time: frame i goes out ``(t_i - t_start) / speed`` seconds after the first one
-(``--speed 1`` is real time, ``--speed 50`` fifty times faster). ``t`` in each batch is
-the sequence's own time (seconds since its first annotated frame), so a consumer bins it
-exactly as ``swarm crowd`` bins the file; the pedestrian ids are the file's, the
-positions its metres. ``--start``/``--end`` replay a part (sequence seconds).
-
-The field of view is the scene (the bounding box of every position of the sequence) or
-``--fov``; only pedestrians inside it are reported, each missed with probability
-``--miss`` and moved by Gaussian noise ``--noise`` (m), like ``swarm observer``
-(robots.observer.observe). A frame in which it sees nobody is published as an empty
-batch (it looked); frames missing from the file (the sequence's holes) are not
-published at all.
-
-A replay is a recording, so nothing is dropped: the publisher blocks (congestion control
-BLOCK) rather than lose a batch when a subscriber is slow, and falls behind the clock
-instead (it never skips a frame). ``--wait-for ROLE/ID`` (repeatable) waits for those
-processes' presence tokens, then for a matching subscriber, before the first frame, so
-a consumer started at the same time misses nothing. At the end it logs "replay done",
-stays ``--linger`` seconds, and exits 0 (a launcher runs it as a oneshot process).
+Any recording swarm.wire.tracks reads (a pedestrian sequence, a user's drifters or
+tracked particles in a ``t,id,x,y`` CSV): each distinct time goes out as an
+ObservationBatch on ``fleet/observer/<id>/observations``, ``(t_i - t_start) / speed``
+seconds after the first, with the recording's own ``t`` and ids, so ``swarm fusion`` and
+``swarm crowd-live`` run on it unchanged. ``Replay`` is the zenoh-free part (what to send
+and when); the field of view, misses and noise are an observer's (robots.observer).
+Nothing is dropped: the publisher blocks rather than lose a batch (it falls behind the
+clock instead); ``--wait-for ROLE/ID`` waits for consumers first. At the end it logs
+"replay done", stays ``--linger`` s and exits 0. docs/crowd.md.
 """
 
 from __future__ import annotations
@@ -40,7 +28,7 @@ import numpy as np
 from robots.observer import FieldOfView, check_field_of_view, check_rates, observe
 from robots.sensors import sensor_rng
 from swarm.wire import keys, schemas
-from swarm.wire.pedestrians import PedestrianSequence
+from swarm.wire.tracks import Tracks, add_timing_arguments
 
 if TYPE_CHECKING:
     import zenoh
@@ -73,8 +61,8 @@ class ReplaySettings:
         check_rates(self.noise, self.miss)
 
 
-def scene_fov(sequence: PedestrianSequence) -> FieldOfView:
-    """The bounding box of every position of the sequence (edges included)."""
+def scene_fov(sequence: Tracks) -> FieldOfView:
+    """The bounding box of every position of the recording (edges included)."""
     (xmin, xmax), (ymin, ymax) = sequence.bounds()
     return (xmin, xmax, ymin, ymax)
 
@@ -82,17 +70,14 @@ def scene_fov(sequence: PedestrianSequence) -> FieldOfView:
 class Replay:
     """The replay's logic, zenoh-free: the frames to publish and their batches."""
 
-    def __init__(
-        self, sequence: PedestrianSequence, settings: ReplaySettings, rng: np.random.Generator
-    ):
+    def __init__(self, sequence: Tracks, settings: ReplaySettings, rng: np.random.Generator):
         self.sequence = sequence
         self.settings = settings
         self.rng = rng
         self.fov = settings.fov if settings.fov is not None else scene_fov(sequence)
         self.seq = 0
         frames = []
-        for _, rows in sequence.frame_rows():
-            t = float(sequence.times[rows[0]])
+        for t, rows in sequence.instants():
             if t < settings.start - 1e-9:
                 continue
             if settings.end is not None and t >= settings.end - 1e-9:
@@ -148,7 +133,9 @@ class Replay:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.wire.config import add_zenoh_arguments
 
-    parser.add_argument("--data", type=Path, required=True, metavar="DIR", help="sequence folder")
+    parser.add_argument(
+        "--data", type=Path, required=True, metavar="PATH", help="a recording: file or folder"
+    )
     parser.add_argument("--id", required=True, help="observer id (one key chunk)")
     parser.add_argument(
         "--speed", type=float, default=1.0, help="times real time (default 1: real time)"
@@ -165,7 +152,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", type=float, default=0.0, metavar="SIGMA", help="m (0)")
     parser.add_argument("--miss", type=float, default=0.0, metavar="P", help="(0)")
     parser.add_argument("--seed", type=int, help="noise/miss seed (with the id)")
-    parser.add_argument("--fps", type=float, help="video frame rate (default: info.txt's, 25)")
+    add_timing_arguments(parser)
     parser.add_argument(
         "--wait-for",
         action="append",
@@ -194,8 +181,8 @@ def _wait_targets(items: Sequence[str]) -> list[tuple[str, str]]:
 
 def run(args: argparse.Namespace) -> int:
     from swarm.wire.config import ConfigError, zenoh_config
-    from swarm.wire.pedestrians import load_sequence
     from swarm.wire.session import SessionError
+    from swarm.wire.tracks import load_tracks
 
     try:
         settings = ReplaySettings(
@@ -212,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--wait-timeout must be positive, got {args.wait_timeout}")
         if not (math.isfinite(args.linger) and args.linger >= 0):
             raise ValueError(f"--linger must be >= 0, got {args.linger}")
-        sequence = load_sequence(args.data, fps=args.fps)
+        sequence = load_tracks(args.data, fps=args.fps, dt=args.dt)
         replay = Replay(sequence, settings, sensor_rng(settings.observer_id, args.seed))
         conf = zenoh_config(args)
     except (ValueError, OSError, ConfigError) as exc:  # KeyExprError is a ValueError

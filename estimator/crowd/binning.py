@@ -200,7 +200,7 @@ def window_from_bins(bins: list[tuple[int, dict[int, _Track]]], bin_seconds: flo
 
 
 def sequence_window(sequence, settings: CrowdSettings) -> CrowdWindow:
-    """The protocol's single window of a :class:`swarm.wire.pedestrians.PedestrianSequence`:
+    """The protocol's single window of a recording (swarm.wire.tracks.Tracks):
     ``settings.steps`` bins of ``settings.stride`` annotation steps from annotation step
     ``settings.start``."""
     if settings.start % settings.stride:
@@ -239,7 +239,7 @@ def _pad_window(window: CrowdWindow, first_bin: int, steps: int) -> CrowdWindow:
     return dataclasses.replace(window, bins=numbers, positions=positions)
 
 
-def frames_of(sequence):
-    """``(t, ids, positions)`` of each annotated frame of a sequence, in time order."""
-    for _, rows in sequence.frame_rows():
-        yield float(sequence.times[rows[0]]), sequence.ids[rows], sequence.positions[rows]
+def frames_of(tracks):
+    """``(t, ids, positions)`` of each distinct time of a recording, in time order."""
+    for t, rows in tracks.instants():
+        yield t, tracks.ids[rows], tracks.positions[rows]

@@ -1,67 +1,50 @@
-"""`swarm crowd`: coherent sets and regions of a recorded pedestrian sequence.
+"""`swarm crowd`: coherent sets and regions of a recorded crowd.
 
-    swarm crowd --data ../shared/data/eth_biwi/hotel --out results/crowd_hotel.json \\
-        --figure docs/crowd_hotel.png
+    swarm crowd --data data/eth_biwi/hotel --out results/crowd_hotel.json \\
+        --figure results/crowd_hotel.png
 
-Reads a sequence folder in the ETH/BIWI format (swarm.wire.pedestrians), runs the protocol of
-estimator.crowd on its single window (by default the paper's 51 steps of 4.8 s from the
-start), infers the regions (estimator.regions), scores the sets against the dataset's
-``groups.txt``, and then (unless ``--no-online``) runs the online estimate with
-forgetting over the whole sequence. Writes the JSON (below) and optionally a figure of
-the scene from above: the window's trajectories coloured by set, the regions drawn and
-labelled; beside it the online estimate over time.
-
-JSON: ``pedestrians`` (tracked in the window), ``steps`` (bins of the window),
-``snapshots`` (non-empty bins absorbed), ``sets`` (label, kind, members, polygon, and
-the motion figures of the kind), ``groups_together`` and ``groups_together_chance``
-(the mean over ``--chance-draws`` seeded draws of random sets of the same sizes),
-``groups`` (the groups considered and skipped, the draws' spread, the exact expectation,
-the p-value), ``eigenvalues``, ``window``, ``sequence``, ``online`` and ``settings``
-(every parameter used).
-
-Exit code 0 on success, 1 when the data cannot be read or the window tracks too few
-pedestrians (the error names the file, line and column, or what was missing).
+``--data`` is any recording swarm.wire.tracks reads (an ETH/BIWI folder, a ``frame id x
+y`` file, a CSV with ``t,id,x,y``); ``--protocol auto`` (the default) fits the protocol to
+the recording, ``paper`` is the paper's reading of hotel (estimator.crowd.protocol). The
+JSON (estimator.crowd.report) and the figure (estimator.crowd.figure) are written; a short
+summary is logged. Exit code 0 on success, 1 when the data cannot be read or the window
+tracks too few pedestrians (the error names the file, line and column, or what was
+missing), 2 for bad options.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from estimator.crowd import (
-    AGGREGATES,
-    FILLS,
-    CrowdEstimate,
-    CrowdFit,
-    CrowdSettings,
-    GroupAgreement,
-    fit_window,
-    group_agreement,
-    online_estimates,
-    scene_hull,
-    sequence_window,
-)
-from estimator.crowd.regions import KINDS, Region, distance_to_polygon, infer_regions
+from estimator.crowd import AGGREGATES, FILLS, CrowdSettings
+from estimator.crowd.figure import draw_figure
+from estimator.crowd.protocol import PROTOCOLS, choose
+from estimator.crowd.report import analyse
 from estimator.solvers import SOLVERS
+from swarm.wire.jsonio import write_json
+from swarm.wire.tracks import add_timing_arguments, load_tracks
 
 log = logging.getLogger(__name__)
 
-KIND_COLOURS = {"entry": "tab:green", "exit": "tab:red", "waiting": "tab:blue", "other": "0.5"}
-SET_COLOURS = ("tab:orange", "tab:purple", "tab:cyan", "tab:olive", "tab:pink", "tab:brown")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", type=Path, required=True, metavar="DIR", help="sequence folder")
+    parser.add_argument(
+        "--data", type=Path, required=True, metavar="PATH", help="a recording: file or folder"
+    )
     parser.add_argument("--out", type=Path, required=True, metavar="FILE.json")
     parser.add_argument("--figure", type=Path, metavar="FILE.png")
-    parser.add_argument("--fps", type=float, help="video frame rate (default: info.txt's, else 25)")
+    add_timing_arguments(parser)
+    parser.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default="auto",
+        help="auto: bins, window, speeds and edge from the recording; paper: the paper's "
+        "reading of hotel (51 steps of 12 annotation steps from the start). Options given "
+        "explicitly win over either (default: auto)",
+    )
     add_protocol_arguments(parser, single_window=True)
 
 
@@ -71,18 +54,22 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, *, single_window: bo
     length and start, the online pass, the chance baseline)."""
     d = CrowdSettings()
     p = parser.add_argument_group("protocol")
+
+    def chosen(default: object) -> object:
+        """A recorded window's protocol chooses these (None: not given); live, the default."""
+        return None if single_window else default
+
     if single_window:
-        p.add_argument("--steps", type=int, default=d.steps, help=f"bins in the window ({d.steps})")
+        p.add_argument("--steps", type=int, help=f"bins in the window ({d.steps})")
     p.add_argument(
-        "--stride", type=int, default=d.stride, help=f"annotation steps per bin ({d.stride})"
-    )
+        "--stride", type=int, default=chosen(d.stride),
+        help=f"annotation steps per bin (paper: {d.stride})",
+    )  # fmt: skip
     if single_window:
         p.add_argument(
-            "--start",
-            type=int,
-            default=d.start,
-            help="first annotation step of the window, a multiple of --stride (0)",
-        )
+            "--start", type=int,
+            help="first annotation step of the window, a multiple of --stride (paper: 0)",
+        )  # fmt: skip
     p.add_argument(
         "--aggregate",
         choices=AGGREGATES,
@@ -122,8 +109,14 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, *, single_window: bo
     if single_window:
         o.add_argument("--no-online", action="store_true", help="the single window only")
     k = parser.add_argument_group("regions")
-    k.add_argument("--wait-speed", type=float, default=d.wait_speed, help="m/s (0.3)")
-    k.add_argument("--edge", type=float, default=d.edge, help="metres from the boundary (1)")
+    k.add_argument(
+        "--wait-speed", type=float, default=chosen(d.wait_speed),
+        help=f"m/s (paper: {d.wait_speed:g})",
+    )  # fmt: skip
+    k.add_argument(
+        "--edge", type=float, default=chosen(d.edge),
+        help=f"metres from the scene's boundary (paper: {d.edge:g})",
+    )  # fmt: skip
     k.add_argument("--majority", type=float, default=d.majority, help="(0.5)")
     if single_window:
         parser.add_argument(
@@ -134,14 +127,28 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, *, single_window: bo
         )
 
 
+CHOSEN = ("steps", "stride", "start", "wait_speed", "edge")
+"""The options a protocol chooses in a recorded window (estimator.crowd.protocol)."""
+
+
+def fixed_fields(args: argparse.Namespace) -> frozenset[str]:
+    """The chosen options that were given explicitly (kept whatever the protocol)."""
+    return frozenset(name for name in CHOSEN if getattr(args, name, None) is not None)
+
+
 def settings_from_args(args: argparse.Namespace) -> CrowdSettings:
-    """The CrowdSettings of parsed protocol options (add_protocol_arguments); options of
-    the single window that were not offered keep their defaults."""
+    """The CrowdSettings of parsed protocol options (add_protocol_arguments); options not
+    given or not offered keep CrowdSettings' defaults (the paper's)."""
     d = CrowdSettings()
+
+    def value(name: str) -> Any:
+        given = getattr(args, name, None)
+        return getattr(d, name) if given is None else given
+
     return CrowdSettings(
-        steps=getattr(args, "steps", d.steps),
-        stride=args.stride,
-        start=getattr(args, "start", d.start),
+        steps=value("steps"),
+        stride=value("stride"),
+        start=value("start"),
         aggregate=args.aggregate,
         fill=args.fill,
         min_seen=args.min_seen,
@@ -158,256 +165,11 @@ def settings_from_args(args: argparse.Namespace) -> CrowdSettings:
         seed=args.seed,
         window=args.window,
         decay=args.decay,
-        wait_speed=args.wait_speed,
-        edge=args.edge,
+        wait_speed=value("wait_speed"),
+        edge=value("edge"),
         majority=args.majority,
         chance_draws=getattr(args, "chance_draws", d.chance_draws),
     )
-
-
-# --------------------------------------------------------------------------------------
-# The analysis, pure.
-
-
-def analyse(sequence, settings: CrowdSettings, *, online: bool = True) -> dict[str, Any]:
-    """Everything ``swarm crowd`` writes, as a JSON-ready dict (plus private keys holding
-    the fit and the online estimates, for the figure: ``_fit``, ``_online``)."""
-    window = sequence_window(sequence, settings)
-    fit = fit_window(window, settings)
-    if fit is None:
-        raise ValueError(
-            f"the window tracks {window.ids.size} pedestrians, fewer than the "
-            f"{max(settings.n_sets, settings.n_eigenvectors)} sets/eigenvectors asked for"
-        )
-    scene = scene_hull(sequence.positions[sequence.times < window.end_t])
-    regions = infer_regions(fit, scene, settings)
-    rng = np.random.default_rng(settings.seed)
-    groups = group_agreement(fit.ids, fit.labels, sequence.groups, rng, settings.chance_draws)
-    out: dict[str, Any] = {
-        "data": sequence.name,
-        "pedestrians": fit.n_pedestrians,
-        "steps": int(window.n_steps),
-        "snapshots": fit.n_snapshots,
-        "sets": [r.to_dict() for r in regions],
-        "groups_together": groups.fraction,
-        "groups_together_chance": groups.chance_mean,
-        "groups": groups.to_dict(),
-        "eigenvalues": [float(v) for v in fit.eigenvalues],
-        "window": {
-            "start_s": window.start_t,
-            "end_s": window.end_t,
-            "bin_seconds": window.bin_seconds,
-            "pedestrians_seen": int(window.ids.size),
-            "seen_in_two_or_more_bins": int((window.seen.sum(axis=0) >= 2).sum()),
-            "centre": [float(c) for c in fit.centre],
-        },
-        "sequence": _sequence_dict(sequence, settings),
-        "settings": {**settings.to_dict(), "kernel": "polynomial", "fps": sequence.fps},
-        "_fit": fit,
-        "_regions": regions,
-        "_scene": scene,
-    }
-    if online:
-        estimates = online_estimates(sequence, settings)
-        out["online"] = _online_dict(estimates, sequence.groups, settings)
-        out["_online"] = estimates
-    return out
-
-
-def _sequence_dict(sequence, settings: CrowdSettings) -> dict[str, Any]:
-    speeds, firsts = [], []
-    for pid in sequence.pedestrians.tolist():
-        t, xy = sequence.trajectory(pid)
-        firsts.append(xy[0])
-        if t.size >= 2:
-            speeds.append(
-                float(np.median(np.linalg.norm(np.diff(xy, axis=0), axis=1) / np.diff(t)))
-            )
-    speeds = np.array(speeds)
-    edge = distance_to_polygon(np.array(firsts), scene_hull(sequence.positions))
-    quantiles = (10, 25, 50, 75, 90)
-    return {
-        "rows": sequence.n_rows,
-        "pedestrians": int(sequence.pedestrians.size),
-        "annotated_frames": int(sequence.annotated_steps.size),
-        "frame_step": sequence.frame_step,
-        "fps": sequence.fps,
-        "dt": sequence.dt,
-        "duration_s": float(sequence.times[-1]),
-        "groups": len(sequence.groups),
-        "homography": sequence.homography is not None,
-        "pedestrian_speed_m_s": {
-            "what": "each pedestrian's median speed between consecutive observations",
-            "pedestrians": int(speeds.size),
-            **{f"p{q}": float(np.percentile(speeds, q)) for q in quantiles},
-            "at_most_wait_speed": int((speeds <= settings.wait_speed).sum()),
-            "histogram_0.1_m_s": np.histogram(speeds, bins=np.arange(0.0, 2.6, 0.1))[0].tolist(),
-        },
-        "first_position_edge_m": {
-            "what": "distance of each pedestrian's first position to the scene's hull",
-            **{f"p{q}": float(np.percentile(edge, q)) for q in quantiles},
-            "within_edge": int((edge <= settings.edge).sum()),
-        },
-    }
-
-
-def _online_dict(estimates: list[CrowdEstimate], groups, settings: CrowdSettings) -> dict:
-    rows = []
-    present: Counter[str] = Counter()
-    together, chance = [], []
-    for est in estimates:
-        agreement = group_agreement(
-            est.fit.ids, est.fit.labels, groups, np.random.default_rng(settings.seed), 1
-        )
-        kinds = [r.kind for r in est.regions]
-        present.update(set(kinds))
-        if agreement.fraction is not None:
-            together.append(agreement.fraction)
-            chance.append(agreement.chance_exact)
-        rows.append(
-            {
-                "bin": est.bin,
-                "t": est.t,
-                "pedestrians": est.fit.n_pedestrians,
-                "labels": [r.label for r in est.regions],
-                "kinds": kinds,
-                "sizes": [len(r.members) for r in est.regions],
-                "polygons": [[list(p) for p in r.polygon] for r in est.regions],
-                "groups_considered": agreement.considered,
-                "groups_together": agreement.fraction,
-                "groups_together_chance": agreement.chance_exact,
-            }
-        )
-    return {
-        "estimates": len(estimates),
-        "window_bins": settings.window,
-        "decay": settings.decay,
-        "estimates_with_kind": {k: present.get(k, 0) for k in KINDS},
-        "mean_groups_together": float(np.mean(together)) if together else None,
-        "mean_groups_together_chance": float(np.mean(chance)) if chance else None,
-        "estimates_scored_on_groups": len(together),
-        "series": rows,
-    }
-
-
-# --------------------------------------------------------------------------------------
-# The figure.
-
-
-def draw_figure(result: dict[str, Any], sequence, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fit: CrowdFit = result["_fit"]
-    regions: list[Region] = result["_regions"]
-    online = result.get("_online")
-    fig = plt.figure(figsize=(11, 8.5), layout="constrained")
-    grid = fig.add_gridspec(2, 2, width_ratios=(1.0, 1.25))
-    ax = fig.add_subplot(grid[:, 0])
-    _draw_scene(ax, fit, regions, result["_scene"], sequence)
-    if online:
-        axes = fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[1, 1])
-        _draw_online(*axes, online, result["online"]["series"])
-    else:
-        fig.add_subplot(grid[:, 1]).axis("off")
-    w = result["window"]
-    fig.suptitle(
-        f"{result['data']}: {result['pedestrians']} pedestrians over {result['steps']} steps "
-        f"of {w['bin_seconds']:g} s (t = {w['start_s']:g}-{w['end_s']:g} s); groups together "
-        f"{_pct(result['groups_together'])} (chance {_pct(result['groups_together_chance'])})",
-        fontsize=10,
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _pct(value: float | None) -> str:
-    return "n/a" if value is None else f"{100 * value:.0f}%"
-
-
-def _draw_scene(ax, fit: CrowdFit, regions: list[Region], scene, sequence) -> None:
-    from matplotlib.patches import Polygon
-
-    window = fit.window
-    lo, hi = window.start_t, window.end_t
-    colour = {}
-    for r in regions:
-        colour[r.label] = SET_COLOURS[r.label % len(SET_COLOURS)]
-    in_window = (sequence.times >= lo) & (sequence.times < hi)
-    for pid, label in zip(fit.ids.tolist(), fit.labels.tolist(), strict=True):
-        rows = np.flatnonzero(in_window & (sequence.ids == pid))
-        xy = sequence.positions[rows]
-        ax.plot(xy[:, 0], xy[:, 1], color=colour[label], lw=0.7, alpha=0.8)
-    ax.scatter(
-        fit.reference[:, 0],
-        fit.reference[:, 1],
-        c=[colour[label] for label in fit.labels.tolist()],
-        s=12,
-        edgecolors="k",
-        linewidths=0.3,
-        zorder=3,
-        label="first position in the window",
-    )
-    if len(scene) >= 3:
-        ax.add_patch(Polygon(scene, closed=True, fill=False, ls=":", ec="0.4", lw=0.8))
-    for r in regions:
-        poly = np.asarray(r.polygon)
-        c = colour[r.label]
-        if poly.shape[0] >= 3:
-            ax.add_patch(Polygon(poly, closed=True, fc=c, ec="none", alpha=0.15))
-            ax.add_patch(Polygon(poly, closed=True, fill=False, ec=c, lw=2.0))
-        centre = poly.mean(axis=0)
-        ax.annotate(
-            f"set {r.label}: {r.kind.upper()}\n{len(r.members)} people",
-            centre,
-            ha="center",
-            va="center",
-            fontsize=8,
-            weight="bold",
-            color="k",
-            bbox={"boxstyle": "round", "fc": "white", "ec": c, "lw": 1.5, "alpha": 0.9},
-            zorder=5,
-        )
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(
-        "trajectories in the window and regions (hull of the first positions), by set; "
-        "dotted: the scene",
-        fontsize=8,
-    )
-    ax.legend(loc="lower left", fontsize=7)
-    ax.grid(alpha=0.3)
-
-
-def _draw_online(ax_kinds, ax_groups, estimates: list[CrowdEstimate], series) -> None:
-    t = np.array([e.t for e in estimates])
-    for kind in KINDS:
-        counts = [sum(len(r.members) for r in e.regions if r.kind == kind) for e in estimates]
-        ax_kinds.plot(t, counts, color=KIND_COLOURS[kind], label=kind, lw=1.2)
-    ax_kinds.set_ylabel("pedestrians in sets of each kind")
-    ax_kinds.set_title("online estimate (sliding window), after every bin", fontsize=9)
-    ax_kinds.legend(fontsize=7, ncol=4)
-    ax_kinds.grid(alpha=0.3)
-    ax_groups.set_xlabel("t (s), end of the window")
-    ax_groups.set_ylabel("groups in one set")
-    ax_groups.grid(alpha=0.3)
-    ax_groups.set_ylim(-0.05, 1.05)
-    scored = [row for row in series if row["groups_together"] is not None]
-    t = [row["t"] for row in scored]
-    ax_groups.plot(t, [r["groups_together"] for r in scored], "k", lw=1.2, label="coherent sets")
-    ax_groups.plot(
-        t,
-        [r["groups_together_chance"] for r in scored],
-        color="0.5",
-        lw=1.0,
-        ls="--",
-        label="random sets of the same sizes (expectation)",
-    )
-    ax_groups.legend(fontsize=7)
 
 
 # --------------------------------------------------------------------------------------
@@ -415,50 +177,56 @@ def _draw_online(ax_kinds, ax_groups, estimates: list[CrowdEstimate], series) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from swarm.wire.pedestrians import load_sequence
-
     try:
-        settings = settings_from_args(args)
-        sequence = load_sequence(args.data, fps=args.fps)
-        log.info(
-            "%s: %d rows, %d pedestrians, %d annotated frames, dt %g s, %d groups",
-            sequence.name,
-            sequence.n_rows,
-            sequence.pedestrians.size,
-            sequence.annotated_steps.size,
-            sequence.dt,
-            len(sequence.groups),
-        )
-        result = analyse(sequence, settings, online=not args.no_online)
-    except (ValueError, OSError) as exc:
+        base = settings_from_args(args)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    try:
+        tracks = load_tracks(args.data, fps=args.fps, dt=args.dt)
+        choice = choose(tracks, base, args.protocol, fixed_fields(args))
+        for name, why in choice.derived.items():
+            log.info("protocol %s: %s = %s (%s)", choice.name, name, why["value"], why["why"])
+        result = analyse(tracks, choice, online=not args.no_online)
+    except (ValueError, OSError) as exc:  # TrackFormatError is a ValueError
         log.error("%s", exc)
         return 1
     public = {k: v for k, v in result.items() if not k.startswith("_")}
     try:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(json.dumps(public, indent=1, default=_json_default) + "\n")
-        os.replace(tmp, args.out)
+        write_json(args.out, public, indent=1)
         if args.figure is not None:
-            draw_figure(result, sequence, args.figure)
+            draw_figure(result, tracks, args.figure)
     except OSError as exc:
         log.error("cannot write: %s", exc)
         return 1
-    _log_summary(public)
+    _log_summary(public, args)
     return 0
 
 
-def _log_summary(result: dict[str, Any]) -> None:
+def _log_summary(result: dict[str, Any], args: argparse.Namespace) -> None:
+    """A few lines for people; everything else is in the JSON."""
+    timing = result["timing"]
+    log.info("%s: %s; %d warnings", result["data"], timing["how"], len(result["warnings"]))
     kinds = ", ".join(f"set {s['label']} {s['kind']} ({s['size']})" for s in result["sets"])
+    w = result["window"]
     log.info(
-        "%d pedestrians over %d steps: %s; groups together %s of %d (chance %s)",
-        result["pedestrians"],
-        result["steps"],
-        kinds,
+        "%d pedestrians over %d steps of %g s (t = %g-%g s): %s",
+        result["pedestrians"], result["steps"], w["bin_seconds"], w["start_s"], w["end_s"], kinds,
+    )  # fmt: skip
+    log.info(
+        "groups together %s of %d (chance %s)",
         _fmt(result["groups_together"]),
         result["groups"]["considered"],
         _fmt(result["groups_together_chance"]),
     )
+    near = result.get("kinds_vs_destinations")
+    if near is not None:
+        log.info(
+            "ending near a destination (within %.2g m): exit members %s (chance %s), waiting "
+            "members away %s (chance %s)",
+            near["near_m"], _fmt(near["exit"]["fraction"]), _fmt(near["exit"]["chance"]),
+            _fmt(near["waiting"]["fraction"]), _fmt(near["waiting"]["chance"]),
+        )  # fmt: skip
     online = result.get("online")
     if online:
         log.info(
@@ -468,17 +236,8 @@ def _log_summary(result: dict[str, Any]) -> None:
             _fmt(online["mean_groups_together"]),
             _fmt(online["mean_groups_together_chance"]),
         )
+    log.info("wrote %s%s", args.out, "" if args.figure is None else f" and {args.figure}")
 
 
 def _fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
-
-
-def _json_default(value: object) -> object:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, GroupAgreement):
-        return value.to_dict()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -1,45 +1,12 @@
 """Regions of interest from a crowd's coherent sets: a polygon and a kind for each set.
 
-Pure functions, no zenoh. A coherent set of the crowd protocol (estimator.crowd) is a set
-of pedestrians grouped by where they appeared in the window and where they went next.
-Each set becomes a :class:`Region`:
-
-- **Polygon** (metres): the convex hull of the members' reference positions (their first
-  positions in the window, where the estimator places them), counter-clockwise, not
-  closed (the last vertex is not the first again). Fewer than three distinct points, or
-  points on a line, give those points themselves (one or two vertices).
-- **Kind**, from the motion of the members, with the scene's boundary the convex hull of
-  every position seen so far (``scene``):
-
-  * a member is *still* when its net speed over the window (distance from its first to
-    its last observation, over the time between them) is at most ``wait_speed`` m/s;
-    members seen for less than MIN_DURATION s have no speed and do not vote;
-  * a member *enters* when its first observation is within ``edge`` m of the scene's
-    boundary and falls after the window's first bin (someone already there when the
-    window began may have entered long before);
-  * a member *exits* when its last observation is within ``edge`` m of the boundary and
-    falls before the window's last bin (someone still there at the end has not left);
-  * the set is **waiting** when at least ``majority`` of the members with a speed are
-    still; else **entry** when at least ``majority`` of its members enter and they are
-    more than those that exit *from inside the region*; else **exit** when at least
-    ``majority`` of its members exit and fewer enter; else **other**.
-
-  "Exit from inside the region" counts members whose last observation lies within
-  ``edge`` m of the region's polygon: a set of people who appear at one end of a street
-  and leave at the other is an entry region (its polygon is where they come in); a set of
-  people first seen inside the scene who then leave through its edge is an exit region.
-
-- **Heading**: ``heading_coherence`` is the mean resultant length of the moving members'
-  directions (first to last observation; 1 when all walk the same way, near 0 when they
-  walk every way) and ``heading_deg`` their mean direction (0 = +x, 90 = +y): how
-  coherent the set's motion is. It is reported, not used for the kind.
-
-The thresholds are :class:`estimator.crowd.CrowdSettings` fields: ``wait_speed`` 0.3 m/s,
-between standing and walking (``swarm crowd`` reports the sequence's speeds in its JSON,
-``sequence.pedestrian_speed_m_s``: in hotel their distribution has a peak at 0 and one
-near 1.4 m/s); ``edge`` 1 m, since the annotators avoided the border of the scene and
-people are first annotated a little inside it (``sequence.first_position_edge_m``);
-``majority`` 0.5.
+Pure functions, no zenoh. Each set becomes a :class:`Region`: its **polygon** is the
+convex hull of the members' reference positions (their first positions in the window),
+counter-clockwise; its **kind** (entry, exit, waiting, other) comes from the members'
+motion against the scene's boundary (:func:`member_motion`: who stood still, who came in
+or left through the edge within the window) and a majority rule (:func:`_kind`); its
+**heading** says how coherently the members walk. The rules and the thresholds
+(CrowdSettings ``wait_speed``, ``edge``, ``majority``) are in docs/crowd.md, "Kinds".
 """
 
 from __future__ import annotations

@@ -84,3 +84,90 @@ def group_agreement(
 
 def _together(labels: np.ndarray, members: list[np.ndarray]) -> float:
     return float(np.mean([np.all(labels[g] == labels[g[0]]) for g in members]))
+
+
+# --------------------------------------------------------------------------------------
+# Kinds against destinations.txt.
+
+NEAR_OF_EDGE = 2.0
+"""A position is near a destination within this many times the regions' edge distance."""
+
+
+def destination_distance(points: np.ndarray, destinations, bounds) -> np.ndarray:
+    """Each point's distance to the nearest destination, as a place people leave by:
+
+    - a destination inside the scene's bounding box, or just outside it (within one
+      diagonal: a door beside the view), is the nearest point of the box to it;
+    - one far outside (further than a diagonal: a direction, like hotel's points 10^5 m
+      up and down the street) is the whole side of the box that the line from the box's
+      centre towards it crosses: people leave that way anywhere along it.
+    """
+    (x0, x1), (y0, y1) = bounds
+    lo, hi = np.array([x0, y0]), np.array([x1, y1])
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+    diagonal = float(np.hypot(*(hi - lo)))
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    best = np.full(pts.shape[0], np.inf)
+    for point in np.asarray(destinations, dtype=float).reshape(-1, 2):
+        clipped = np.clip(point, lo, hi)
+        if np.linalg.norm(point - clipped) <= diagonal:
+            d = np.linalg.norm(pts - clipped, axis=1)
+        else:
+            offset = (point - centre) / np.maximum(half, 1e-12)
+            axis = int(np.argmax(np.abs(offset)))  # the side the ray leaves through
+            side = hi[axis] if offset[axis] > 0 else lo[axis]
+            d = np.abs(pts[:, axis] - side)
+        best = np.minimum(best, d)
+    return best
+
+
+@dataclass(frozen=True)
+class KindAgreement:
+    """Of the ``members`` of a kind's regions, ``hits`` ended where the kind says (exit:
+    near a destination; waiting: away from them); ``chance`` is the share of every tracked
+    pedestrian that did (what random sets of the same sizes give), ``p_value`` the
+    hypergeometric chance of at least ``hits`` among ``members`` drawn at random."""
+
+    members: int
+    hits: int
+    fraction: float | None
+    chance: float | None
+    p_value: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def kinds_vs_destinations(
+    regions, ids: np.ndarray, last_positions: np.ndarray, destinations, bounds, edge: float
+) -> dict[str, Any] | None:
+    """Whether exit regions' members end near a destination and waiting regions' away
+    from them, beside chance (None without destinations). ``last_positions`` are the
+    tracked pedestrians' last positions in the window, in the order of ``ids``; near is
+    within NEAR_OF_EDGE x ``edge`` (the regions' own edge distance)."""
+    from scipy.stats import hypergeom
+
+    if destinations is None or len(destinations) == 0:
+        return None
+    near_m = NEAR_OF_EDGE * edge
+    near = destination_distance(last_positions, destinations, bounds) <= near_m
+    column = {int(pid): j for j, pid in enumerate(np.asarray(ids).tolist())}
+    out: dict[str, Any] = {
+        "near_m": near_m,
+        "destinations": len(destinations),
+        "tracked": int(near.size),
+        "ended_near": int(near.sum()),
+    }
+    for kind, wanted in (("exit", True), ("waiting", False)):
+        rows = [column[m] for r in regions if r.kind == kind for m in r.members if m in column]
+        hits = int((near[rows] == wanted).sum()) if rows else 0
+        pool = int((near == wanted).sum())
+        result = KindAgreement(
+            members=len(rows),
+            hits=hits,
+            fraction=hits / len(rows) if rows else None,
+            chance=pool / near.size if near.size else None,
+            p_value=float(hypergeom.sf(hits - 1, near.size, pool, len(rows))) if rows else None,
+        )
+        out[kind] = result.to_dict()
+    return out

@@ -1,33 +1,26 @@
-"""Shared by the crowd tests: the real hotel sequence (synthetic ones: synthetic.py).
-
-The hotel data lives beside the repository, at ``../shared/data/eth_biwi/hotel`` from its
-root (CI has it). The tests that use it fail, with the path, when it is missing: they are
-the main tests of the crowd work and must not be skipped silently.
-"""
+"""Shared by the crowd tests: the real hotel sequence, shipped in data/eth_biwi/hotel
+(synthetic ones: synthetic.py)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from support import REPO_ROOT
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-HOTEL_DIR = REPO_ROOT / ".." / "shared" / "data" / "eth_biwi" / "hotel"
+HOTEL_DIR = REPO_ROOT / "data" / "eth_biwi" / "hotel"
 
 
 @pytest.fixture(scope="session")
-def hotel_dir() -> Path:
-    if not (HOTEL_DIR / "obsmat.txt").is_file():
-        pytest.fail(f"the hotel sequence is missing: expected {HOTEL_DIR.resolve()}/obsmat.txt")
+def hotel_dir():
+    assert (HOTEL_DIR / "obsmat.txt").is_file(), f"the hotel sequence is missing: {HOTEL_DIR}"
     return HOTEL_DIR
 
 
 @pytest.fixture(scope="session")
 def hotel(hotel_dir):
-    from swarm.wire.pedestrians import load_sequence
+    from swarm.wire.tracks import load_tracks
 
-    return load_sequence(hotel_dir)
+    return load_tracks(hotel_dir)
 
 
 @pytest.fixture(scope="session")

@@ -43,7 +43,7 @@ def test_hotel_json_has_the_acceptance_fields(hotel_dir, tmp_path):
                 "fill", "eps", "seed", "wait_speed", "edge", "chance_draws"):  # fmt: skip
         assert key in settings
     assert settings["kernel"] == "polynomial" and settings["degree"] == 2
-    assert result["sequence"]["rows"] == 6544 and result["sequence"]["dt"] == pytest.approx(0.4)
+    assert result["sequence"]["rows"] == 6544 and result["timing"]["dt"] == pytest.approx(0.4)
     assert figure.read_bytes().startswith(PNG)
 
 
@@ -79,7 +79,7 @@ def test_bad_folders_are_refused_with_a_clear_error(tmp_path, caplog):
     assert "obsmat.txt, line 2" in caplog.text and "expected 8 columns" in caplog.text
     assert not (tmp_path / "x.json").exists()
     assert _crowd("--data", str(tmp_path / "none"), "--out", str(tmp_path / "x.json")) == 1
-    assert "missing" in caplog.text
+    assert "none: no such file or folder" in caplog.text
 
 
 def test_a_window_with_too_few_pedestrians_is_an_error(tmp_path, caplog):

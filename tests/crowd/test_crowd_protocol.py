@@ -23,7 +23,7 @@ from estimator.crowd import (
     sequence_window,
 )
 from estimator.crowd.regions import KINDS
-from swarm.wire.pedestrians import load_sequence
+from swarm.wire.tracks import load_tracks as load_sequence
 
 from .synthetic import three_streams, write_sequence
 
