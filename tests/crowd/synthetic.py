@@ -76,3 +76,38 @@ def three_streams(
                 rows.append((start_frame + frame_step * s, pid, x + jitter[0], y + jitter[1]))
     rows.sort(key=lambda r: (r[0], r[1]))
     return rows, streams
+
+
+def queue_scene(rng: np.random.Generator, *, per_stream: int = 14, duration: float = 120.0):
+    """Rows (frame, id, x, y) of a slow queue, 0.4 s steps at 25 fps, built so that playing
+    it backwards swaps its entries and exits:
+
+    - stream E (ids 1..): people come in at the left edge (x = -12) at 8-60 s and shuffle
+      right at 0.1 m/s, still in view at the end;
+    - stream X (ids 101..): E mirrored in space and time: in view from the start at
+      x = 0.8-6, shuffling right at 0.1 m/s until they leave at the right edge (x = 12);
+    - stream W (ids 201..): people standing at (0, 6) the whole time (a few cm of jitter).
+    """
+    times = np.arange(0.0, duration + 1e-9, 0.4)
+    rows, streams = [], {"E": [], "X": [], "W": []}
+    for k in range(per_stream):
+        arrive = rng.uniform(8.0, 60.0)
+        y = rng.uniform(-3.0, -1.0)
+        for name, base, sign in (("E", 1, 1.0), ("X", 101, -1.0)):
+            pid = base + k
+            streams[name].append(pid)
+            for t in times:
+                # X(t) is E(duration - t) mirrored in x: x -> -x.
+                s = t if sign > 0 else duration - t
+                if s < arrive:
+                    continue
+                x = -12.0 + 0.1 * (s - arrive)
+                rows.append((round(25 * t), pid, sign * x, y if sign > 0 else -y))
+        pid = 201 + k
+        streams["W"].append(pid)
+        home = np.array([0.0, 6.0]) + rng.normal(0.0, 0.5, size=2)
+        for t in times:
+            x, yy = home + rng.normal(0.0, 0.02, size=2)
+            rows.append((round(25 * t), pid, x, yy))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    return rows, streams
