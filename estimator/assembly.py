@@ -287,6 +287,7 @@ class SnapshotAssembler:
         self._open: dict[int, _OpenTime] = {}
         self._live: frozenset[str] = frozenset()
         self._live_known = False  # set_live was called: the reference waits for the live
+        self._were_live = False  # some source was live once: when none is, none will report
         self._best: _Candidate | None = None  # the best incomplete reference candidate
         self._incomplete = 0  # consecutive incomplete reference candidates
         self._last_released: int | None = None
@@ -347,6 +348,7 @@ class SnapshotAssembler:
         releases (a time that waited only for a source that has left)."""
         self._live = frozenset(sources)
         self._live_known = True
+        self._were_live = self._were_live or bool(self._live)
         return self._release_ready()
 
     def flush(self) -> list[Snapshot]:
@@ -380,7 +382,9 @@ class SnapshotAssembler:
         released: list[Snapshot] = []
         while len(self._open) > self.window_steps + 1:
             released += self._release(min(self._open), "window")
-        if self._live:
+        if self._live or self._were_live:
+            # Every source gone (a replay that ended, its token and last message racing):
+            # nothing can complete an open time any more, so each is complete now.
             complete = [
                 key for key, slot in self._open.items() if self._live <= slot.messages.keys()
             ]

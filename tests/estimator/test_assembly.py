@@ -1,6 +1,8 @@
 """Snapshot assembly (estimator.assembly) and the fusion's pure parts (estimator.fuser, the
 CLI's checks): checks at the boundary, grouping by time, merging, the window, late and duplicate
-messages, the tracked particles, and the estimator step behind the service. No zenoh."""
+messages, the tracked particles, and the estimator step behind the service. No zenoh.
+Over 600 lines: the assembler's rules are tested one by one, in the order docs/fusion.md
+states them."""
 
 from __future__ import annotations
 
@@ -375,6 +377,16 @@ def test_no_live_sources_means_no_early_release():
     asm.add(batch("a", 0.0, [1]))
     assert asm.set_live(()) == []
     assert asm.open_times == [0.0]
+
+
+def test_a_message_arriving_after_every_source_left_is_released():
+    # A replay's last batch and the end of its presence token race through the router.
+    asm = SnapshotAssembler(window_steps=10, min_observed=1)
+    asm.set_live({"observer/a"})
+    asm.add(batch("a", 0.0, [1]))
+    asm.set_live(())
+    [snap] = asm.add(batch("a", 1.0, [1]))
+    assert snap.t == 1.0 and asm.open_times == []
 
 
 def test_too_many_sources_for_one_time():
