@@ -15,7 +15,7 @@ import queue
 import threading
 import time
 from collections import Counter, defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -65,6 +65,13 @@ class Recorder:
             self._truth.setdefault(
                 truth.step, TruthStep(truth.t, truth.step, truth.ids, truth.positions)
             )
+
+    def add_recording(self, instants: Iterable[tuple[float, np.ndarray, np.ndarray]]) -> None:
+        """A replayed recording is the run's truth: ``(t, ids, positions)`` per instant,
+        numbered as steps in time order."""
+        with self._lock:
+            for step, (t, ids, positions) in enumerate(instants):
+                self._truth.setdefault(step, TruthStep(float(t), step, ids, positions))
 
     def add_observation(self, batch: schemas.ObservationBatch) -> None:
         with self._lock:

@@ -208,7 +208,7 @@ class Launcher:
 
     def _open_monitor(self) -> None:
         s = self.scenario
-        if s.world is None and s.estimator is None and s.fusion is None and not s.wait_for:
+        if s.world is None and s.replay is None and not s.runs_fusion and not s.wait_for:
             return
         from swarm.app.evaluation import Monitor
         from swarm.wire.session import SessionError, open_session
@@ -293,7 +293,8 @@ class Launcher:
         stopper = self._stopper
         assert stopper is not None
         deadline = run_started + self.duration
-        world = next((c for c in self.children if c.plan.role == "world"), None)
+        # The scenario's clock: the world, or a replay; the run is done when it says so.
+        world = next((c for c in self.children if c.plan.done is not None), None)
         has_fusion = any(c.plan.role == "fusion" for c in self.children)
         expected_t = self.scenario.last_observed_t()
         others = [c for c in self.children if c.plan.role != "router"]
@@ -330,8 +331,9 @@ class Launcher:
         recorder = self.monitor.recorder
         last = recorder.last_sets
         if last is not None and expected_t is not None:
-            assert self.scenario.world is not None
-            if last.t >= expected_t - 1e-6 * self.scenario.world.dt:
+            step = self.scenario.time_step
+            assert step is not None
+            if last.t >= expected_t - 1e-6 * step:
                 log.info("fusion published sets for the last step (t=%g)", last.t)
                 return True
         quiet_since = max(world.done_at, recorder.last_sets_monotonic or 0.0)

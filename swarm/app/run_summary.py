@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm.app.evaluation import Recorder, fusion_summary, reference_sets
-from swarm.app.scenario import EstimatorSpec, FusionSpec, Scenario
+from swarm.app.scenario import EstimatorSpec, FusionSpec, ReplaySpec, Scenario
 from swarm.wire import schemas
 
 log = logging.getLogger(__name__)
@@ -46,6 +46,8 @@ def summarise(
         "fusion": None,
     }
     missions = recorder.missions() if recorder is not None else {}
+    if scenario.replay is not None and recorder is not None:
+        record_replayed_truth(recorder, scenario.replay)
     if scenario.runs_fusion:
         summary["fusion"] = evaluate_fusion(
             scenario,
@@ -58,6 +60,20 @@ def summarise(
         if figure is not None and recorder is not None:
             draw_missions_figure(figure, scenario, recorder, missions)
     return summary
+
+
+def record_replayed_truth(recorder: Recorder, replay: ReplaySpec) -> None:
+    """A replay's truth is its recording: the fusion is then scored against the
+    estimator's offline result on the very data it was sent."""
+    from swarm.wire.tracks import load_tracks
+
+    try:
+        tracks = load_tracks(replay.data, fps=replay.fps, dt=replay.given_dt)
+    except (ValueError, OSError) as exc:
+        log.warning("cannot read the replayed recording again: %s", exc)
+        return
+    instants = tracks.instants()
+    recorder.add_recording((t, tracks.ids[rows], tracks.positions[rows]) for t, rows in instants)
 
 
 def read_stats(path: Path) -> dict[str, Any] | None:

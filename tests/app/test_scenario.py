@@ -1,4 +1,6 @@
-"""Scenario files: parsing, validation (every error names its field), derived commands."""
+"""Scenario files: parsing, validation (every error names its field), derived commands.
+Over 600 lines: one parametrised table of every refused field and its message; the
+[replay] table has its own file (test_scenario_replay.py)."""
 
 import argparse
 import copy
@@ -397,8 +399,7 @@ def test_deploy_files_are_valid(path):
     s = sc.load(path)
     assert s.name == path.stem
     # A simulated world and the fusion, or a recorded sequence replayed (deploy/hotel.toml).
-    replayed = any(p.swarm == "replay" for p in s.processes)
-    assert (s.world is not None and s.estimator is not None) or replayed
+    assert (s.world is not None and s.estimator is not None) or s.replay is not None
     # A secure scenario's router is on TLS only, under the name its certificate holds.
     local = r"tls/localhost:\d+" if s.security is not None else r"tcp/127\.0\.0\.1:\d+"
     assert re.fullmatch(local, s.router_endpoint)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import threading
+from pathlib import Path
 
 import pytest
 from support import swarm_command
@@ -93,20 +94,18 @@ def test_replay_to_live_regions_equals_the_offline_protocol(
 
 
 def test_hotel_scenario_runs_the_replay_and_the_crowd_service():
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[2]
     scenario = load_scenario(root / "deploy" / "hotel.toml")
     plans = {p.name: p for p in plan(scenario, python="python")}
-    assert set(plans) == {"router", "crowd", "observer"}
-    crowd, observer = plans["crowd"].argv, plans["observer"].argv
+    assert set(plans) == {"router", "crowd", "observer/hotel-cam"}
+    crowd, observer = plans["crowd"].argv, plans["observer/hotel-cam"].argv
     assert crowd[3] == "crowd-live" and "--exit-when-done" in crowd
     assert observer[3] == "replay" and observer[observer.index("--wait-for") + 1] == "crowd/hotel"
-    assert plans["crowd"].oneshot and plans["observer"].oneshot
-    data = observer[observer.index("--data") + 1]
-    from swarm.wire.pedestrians import resolve_folder
-
-    assert (resolve_folder(data) / "obsmat.txt").is_file()
+    assert plans["crowd"].oneshot and plans["observer/hotel-cam"].oneshot
+    # The recording ships with the project, found from the scenario file wherever it runs.
+    data = Path(observer[observer.index("--data") + 1])
+    assert data == root / "data" / "eth_biwi" / "hotel" and (data / "obsmat.txt").is_file()
+    assert scenario.replay is not None and scenario.replay.last_t == pytest.approx(722.4)
     # Its router port is its own among the deploy files.
     port = scenario.router_endpoint.rsplit(":", 1)[1]
     others = [p for p in (root / "deploy").glob("*.toml") if p.name != "hotel.toml"]

@@ -49,6 +49,26 @@ class WorldSpec:
 
 
 @dataclass(frozen=True)
+class ReplaySpec:
+    """A recording replayed in its own time instead of a simulated world (``[replay]``):
+    an aerial observer ``id`` publishing every distinct time of ``data`` (swarm replay).
+    ``last_t`` (the recording's last time, s) and ``dt`` (its annotation step) are read
+    from the file when the scenario is, so a bad file is refused then."""
+
+    data: Path
+    last_t: float
+    dt: float
+    id: str = "replay"
+    speed: float = 1.0
+    fps: float | None = None
+    given_dt: float | None = None
+    noise: float | None = None
+    miss: float | None = None
+    seed: int | None = None
+    wait_for: tuple[tuple[str, str], ...] = ()
+
+
+@dataclass(frozen=True)
 class EstimatorSpec:
     """The fusion's estimator flags; defaults are those of the ``swarm fusion`` contract."""
 
@@ -146,6 +166,7 @@ class Scenario:
     zenoh_args: tuple[str, ...] = ()
     wait_for: tuple[tuple[str, str], ...] = ()  # (role, id) of processes started elsewhere
     world: WorldSpec | None = None
+    replay: ReplaySpec | None = None
     estimator: EstimatorSpec | None = None
     fusion: FusionSpec | None = None
     observers: tuple[ObserverSpec, ...] = ()
@@ -190,12 +211,21 @@ class Scenario:
         zenoh_args = (*self.process_zenoh_args, *monitor)
         return dataclasses.replace(self, security=security, zenoh_args=zenoh_args)
 
+    @property
+    def time_step(self) -> float | None:
+        """Seconds between the steps of the scenario's clock (the world's or the replay's)."""
+        if self.world is not None:
+            return self.world.dt
+        return None if self.replay is None else self.replay.dt
+
     def last_observed_t(self) -> float | None:
-        """World time of the last step any observer looks at (None without a world).
+        """World time of the last step any observer looks at (None without a clock).
 
         Observers observe steps that are multiples of their ``every`` (default 1); with
-        gliders only, every step counts.
+        gliders only, every step counts; a replay ends at its recording's last time.
         """
+        if self.replay is not None:
+            return self.replay.last_t
         if self.world is None:
             return None
         steps = self.world.steps

@@ -27,6 +27,7 @@ from swarm.app.scenario.model import (
     GliderSpec,
     ObserverSpec,
     ProcessSpec,
+    ReplaySpec,
     RouterSpec,
     Scenario,
     SecuritySpec,
@@ -55,6 +56,7 @@ FIELDS: Mapping[str, tuple[str, ...]] = MappingProxyType(
         "glider": ("id", "start", "noise", "seed", "flow"),
         "process": ("name", "role", "swarm", "exec", "args", "zenoh", "ready", "oneshot", "env"),
         "security": ("certs", "extra", "hosts"),
+        "replay": ("data", "id", "speed", "fps", "dt", "noise", "miss", "seed", "wait_for"),
     }
 )  # fmt: skip
 TABLES = tuple(FIELDS)
@@ -88,6 +90,9 @@ def from_dict(data: Mapping[str, Any], *, base: str | Path | None = None) -> Sce
     router_endpoint = endpoint(s.name("router"), s.get("router", required=True))
     router = _router(top.table("router"), router_endpoint)
     world = _world(top.table("world"))
+    replay = _replay(top.table("replay"), base)
+    if world is not None and replay is not None:
+        raise ScenarioError("replay", "a scenario has a [world] or a [replay], not both")
     estimator = _estimator(top.table("estimator"), world)
     fusion = _fusion(top.table("fusion"))
     _check_fusion(estimator, fusion)
@@ -109,6 +114,7 @@ def from_dict(data: Mapping[str, Any], *, base: str | Path | None = None) -> Sce
         zenoh_args=zenoh_args,
         wait_for=_wait_for(s),
         world=world,
+        replay=replay,
         estimator=estimator,
         fusion=fusion,
         observers=tuple(_observer(t, world) for t in top.tables("observer")),
@@ -178,6 +184,40 @@ def _world(w: Table | None) -> WorldSpec | None:
             f"{world.particles} (leave it out or give {paper})",
         )
     return world
+
+
+def _replay(r: Table | None, base: str | Path | None) -> ReplaySpec | None:
+    """A recording instead of a world; the file is read now, so a bad one is refused now."""
+    from swarm.wire.tracks import load_tracks
+
+    if r is None:
+        return None
+    r.known(FIELDS["replay"])
+    data = Path(r.string("data", required=True))
+    if not data.is_absolute():
+        data = Path(base if base is not None else Path.cwd()) / data
+    fps = r.number("fps", positive=True)
+    dt = r.number("dt", positive=True)
+    try:
+        tracks = load_tracks(data, fps=fps, dt=dt)
+    except (ValueError, OSError) as exc:  # TrackFormatError is a ValueError
+        raise ScenarioError(r.name("data"), str(exc)) from None
+    miss = r.number("miss", minimum=0.0)
+    if miss is not None and miss >= 1.0:
+        raise ScenarioError(r.name("miss"), f"must be in [0, 1), got {miss}")
+    return ReplaySpec(
+        data=data.resolve(),
+        last_t=tracks.duration,
+        dt=tracks.dt,
+        id=r.ident("id", default="replay"),
+        speed=r.number("speed", positive=True, default=1.0),
+        fps=fps,
+        given_dt=dt,
+        noise=r.number("noise", minimum=0.0),
+        miss=miss,
+        seed=r.integer("seed", minimum=0),
+        wait_for=_wait_for(r),
+    )
 
 
 def _estimator(e: Table | None, world: WorldSpec | None) -> EstimatorSpec | None:

@@ -8,6 +8,7 @@ router, then every process that listens, then the world, so nobody misses its fi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import sys
@@ -23,6 +24,7 @@ from swarm.app.scenario.model import (
     GliderSpec,
     ObserverSpec,
     ProcessSpec,
+    ReplaySpec,
     RouterSpec,
     Scenario,
     WorldSpec,
@@ -107,6 +109,8 @@ def plan(
     plans += [_process(c, p) for p in scenario.processes]
     if scenario.world is not None:
         plans.append(_world(c, scenario.world))
+    if scenario.replay is not None:
+        plans.append(_replay(c, scenario.replay))
     return tuple(plans)
 
 
@@ -171,6 +175,23 @@ def _world(c: _Context, w: WorldSpec) -> ProcessPlan:
     return c.node("world", w.id, args, r"world ready", STAGE_WORLD, done=r"world done")
 
 
+def _replay(c: _Context, r: ReplaySpec) -> ProcessPlan:
+    """The replay starts last, as the world would, once the fusion (and ``wait_for``) hear
+    it; it finishes when the recording does."""
+    s = c.scenario
+    args: list[object] = ["replay", "--data", r.data, "--id", r.id, "--speed", r.speed]
+    args += _optional(("--fps", r.fps), ("--dt", r.given_dt), ("--noise", r.noise))
+    args += _optional(("--miss", r.miss), ("--seed", r.seed))
+    waits = list(r.wait_for)
+    if s.runs_fusion:
+        waits.insert(0, ("fusion", (s.fusion or FusionSpec()).id))
+    for role, pid in waits:
+        args += ["--wait-for", f"{role}/{pid}"]
+    plan = c.node("observer", r.id, args, rf"observer {re.escape(r.id)} ready", STAGE_WORLD,
+                  done=r"replay done")  # fmt: skip
+    return dataclasses.replace(plan, oneshot=True)
+
+
 def _process(c: _Context, p: ProcessSpec) -> ProcessPlan:
     """A ``[[process]]``: a swarm command (a client of the router unless ``zenoh = false``)
     or any program; ``{router}``, ``{python}`` and (secure) ``{certs}`` are substituted."""
@@ -231,6 +252,8 @@ def identities(scenario: Scenario) -> tuple[certs.Identity, ...]:
                 raise ScenarioError(f"process[{i}]", f"no identity: {exc}") from None
     if scenario.world is not None:
         found.append(Identity("world", scenario.world.id))
+    if scenario.replay is not None:
+        found.append(Identity("observer", scenario.replay.id))
     found += [Identity(role, pid) for role, pid in scenario.wait_for]
     if scenario.security is not None:
         found += scenario.security.extra
