@@ -1,30 +1,14 @@
 """The crowd service: a crowd's coherent sets and regions, live, with forgetting.
 
-The service subscribes to every aerial observer's ObservationBatch
-(``keys.ALL_OBSERVATIONS``: ``swarm replay`` of a recorded sequence, or ``swarm
-observer``), bins the observations into protocol steps and, after every bin that closes,
-recomputes the coherent sets of the last ``--window`` bins and their regions
-(:class:`estimator.crowd.CrowdMonitor`, the same code as ``swarm crowd``'s online
-estimate), and publishes a CrowdRegions on ``fleet/crowd/<id>/regions``.
-
-Why not the generic fusion (``swarm fusion``): it tracks the particles of its first
-snapshot for the whole run and counts every particle seen later as "untracked". In a
-crowd almost everyone arrives later (in hotel, the first frame holds 10 of 390 people), so
-its sets would be those of the first few pedestrians until they leave, then nothing.
-This service re-chooses the tracked pedestrians with every window instead, and its
-window is the forgetting.
-
-Threads: the zenoh callback only decodes and checks (estimator.assembly's
-``decode_observations``; a refusal is counted by reason and logged, rate-limited) and
-enqueues; the "crowd" thread drains the queue, bins every batch and, when a bin closed,
-estimates once for all of them (when it falls behind it skips intermediate estimates,
-never observations; a batch for a bin already closed is counted "late"), then publishes.
-
-End of data: when every observer it heard from has left (their presence tokens) and
-nothing came for ``--end-grace`` seconds, the open bin is closed and a last estimate
-published; with ``--exit-when-done`` the service then exits 0 (a oneshot for
-``swarm up``). ``--out FILE.json`` gets the latest estimate and the counters at exit, in
-the format of ``swarm crowd``'s sets.
+It subscribes to every aerial observer's ObservationBatch (``keys.ALL_OBSERVATIONS``:
+``swarm replay`` or ``swarm observer``), bins them into protocol steps and, after every
+bin that closes, recomputes the sets of the last ``--window`` bins and their regions
+(estimator.crowd.CrowdMonitor, the code of ``swarm crowd``'s online estimate), then
+publishes a CrowdRegions on ``fleet/crowd/<id>/regions``. The zenoh callback only decodes,
+checks and enqueues (refusals counted by reason); the "crowd" thread bins and estimates,
+skipping estimates, never observations, when behind. When every observer has left it
+closes the last bin (``--exit-when-done``: then exits 0). Why not ``swarm fusion``, and
+the rest: docs/crowd.md, "Live".
 """
 
 from __future__ import annotations

@@ -17,11 +17,14 @@ TOOLS: dict[str, tuple[str, str]] = {
     "certs": ("swarm.app.certs_cli", "TLS certificates and access rules of a secure deployment"),
     "signing": ("swarm.app.signing_keys", "MAVLink 2 signing key files: make one, check one"),
     "mission": ("planner.mission_cli", "upload/download/clear a vehicle's MAVLink mission"),
-    "replay": ("robots.replay", "aerial observer replaying a recorded pedestrian sequence"),
+    "replay": ("robots.replay", "aerial observer replaying a recording in its own time"),
     "table1": ("estimator.table1", "reproduce Table I of the paper (double gyre, Bickley jet)"),
     "bench": ("swarm.app.bench", "benchmarks (estimator, ...): measured figures as JSON"),
     "navigate": ("swarm.app.navigate", "benchmark flow-aware missions against baselines (JSON)"),
-    "crowd": ("estimator.crowd.cli", "coherent sets and regions of a pedestrian sequence (JSON)"),
+    "crowd": (
+        "estimator.crowd.cli",
+        "coherent sets and regions of a recorded crowd (JSON, figure)",
+    ),
 }
 
 
