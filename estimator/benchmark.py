@@ -3,7 +3,10 @@
 On the double gyre: Nystrom against the exact solver (and deeptime's dense KernelCCA,
 offline, when installed) at a few sizes, then the default solver at the paper's scale
 (20,000 particles, 201 snapshots), each measurement in a fresh process for its memory
-peak. docs/estimator.md says what is compared and how memory is measured."""
+peak. docs/estimator.md says what is compared and how memory is measured.
+
+Over 600 lines: the runner, its child process and its table are one measurement, read
+together."""
 
 from __future__ import annotations
 

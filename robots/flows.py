@@ -5,6 +5,8 @@ double gyre, the Bickley jet and a steady single gyre standing in for their tank
 a frozen dataclass whose defaults are the paper's values, derives its velocity from a stream
 function with the incompressible convention u = -dpsi/dy, v = dpsi/dx, and works on whole
 (n, 2) arrays at once so that tens of thousands of particles can be advected together.
+Over 600 lines: the flows, their registry and the layouts are one table that scenarios,
+benchmarks and tests read; split per flow, the registry would import them all anyway.
 """
 
 from __future__ import annotations

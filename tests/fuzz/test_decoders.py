@@ -11,6 +11,8 @@ nothing; and valid input afterwards is still handled correctly. Decoders fuzzed:
 - the simulated observer and glider on any truth that decodes;
 - the fusion's query path (``SetsQuery`` -> ``Fuser.query``);
 - MAVLink frames (swarm.wire.mavlink.Codec) and the boat's autopilot on any frame that decodes.
+
+Over 600 lines: one strategy and one property per decoder, sharing the generators.
 """
 
 from __future__ import annotations

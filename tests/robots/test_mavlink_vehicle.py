@@ -1,7 +1,8 @@
 """The boat's MAVLink state machine, without a network: every message goes through real
 MAVLink 2 bytes (``Codec``), so source ids, float32 params and integer coordinates are what
 a ground station would see. Also the ground side's operations (planner.ground) against
-the vehicle over a lossy in-memory link."""
+the vehicle over a lossy in-memory link. Over 600 lines: the mission protocol's states,
+one test each, over the same link helpers."""
 
 from __future__ import annotations
 

@@ -1,3 +1,6 @@
+"""Every wire message: fields, checks with their error texts, round trips, caps and
+bounded allocation. Over 600 lines: one block per message, in the order of schemas.py."""
+
 import copy
 import math
 import tracemalloc
