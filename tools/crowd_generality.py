@@ -32,8 +32,8 @@ sys.path.insert(0, str(ROOT))
 
 from estimator.crowd import CrowdSettings  # noqa: E402
 from estimator.crowd.protocol import choose  # noqa: E402
-from estimator.crowd.regions import member_motion  # noqa: E402
-from estimator.crowd.report import analyse  # noqa: E402
+from estimator.crowd.report import window_motion  # noqa: E402
+from estimator.crowd.validation import mirrored_motion  # noqa: E402
 from swarm.cli import main as swarm  # noqa: E402
 from swarm.wire.tracks import load_tracks, perturb, write  # noqa: E402
 
@@ -72,22 +72,6 @@ def labels_of(result: dict, back: dict | None) -> dict[int, int]:
     return {back.get(m, m): s["label"] for s in result["sets"] for m in s["members"]}
 
 
-def mirrored_motion(original, reversed_tracks) -> dict[str, float]:
-    """Of the pedestrians both windows track: how many entries became exits and back."""
-    facts = []
-    for tracks in (original, reversed_tracks):
-        choice = choose(tracks, CrowdSettings(), "auto")
-        result = analyse(tracks, choice, online=False)
-        fit = result["_fit"]
-        facts.append((fit.ids, member_motion(fit.window, result["_scene"], choice.settings)))
-    (ids, ahead), (ids_back, back) = facts
-    _, here, there = np.intersect1d(ids, ids_back, return_indices=True)
-    return {
-        "entry_became_exit": float((ahead.enters[here] == back.exits[there]).mean()),
-        "exit_became_entry": float((ahead.exits[here] == back.enters[there]).mean()),
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=ROOT / "data" / "eth_biwi" / "hotel")
@@ -118,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
                    "ari": adjusted_rand_score([a[m] for m in common], [b[m] for m in common]),
                    "common": len(common)}  # fmt: skip
             if name == "time reversed":
-                row.update(mirrored_motion(original, load_tracks(folder)))
+                back_tracks = load_tracks(folder)
+                row.update(mirrored_motion(
+                    window_motion(original, choose(original, CrowdSettings(), "auto")),
+                    window_motion(back_tracks, choose(back_tracks, CrowdSettings(), "auto")),
+                ))  # fmt: skip
             rows.append(row)
     _print(rows)
     if args.out is not None:

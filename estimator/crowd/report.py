@@ -19,7 +19,13 @@ from estimator.crowd import (
     sequence_window,
 )
 from estimator.crowd.protocol import Choice, track_motion
-from estimator.crowd.regions import KINDS, distance_to_polygon, infer_regions
+from estimator.crowd.regions import (
+    KINDS,
+    MemberMotion,
+    distance_to_polygon,
+    infer_regions,
+    member_motion,
+)
 from estimator.crowd.validation import kinds_vs_destinations
 
 
@@ -77,6 +83,14 @@ def analyse(sequence, choice: Choice, *, online: bool = True) -> dict[str, Any]:
         out["online"] = _online_dict(estimates, sequence, settings)
         out["_online"] = estimates
     return out
+
+
+def window_motion(sequence, choice: Choice) -> tuple[np.ndarray, MemberMotion]:
+    """The ids the single window tracks and their motion facts (who entered, who left):
+    what must mirror when the recording is played backwards."""
+    result = analyse(sequence, choice, online=False)
+    fit = result["_fit"]
+    return fit.ids, member_motion(fit.window, result["_scene"], choice.settings)
 
 
 def _sequence_dict(sequence, settings: CrowdSettings) -> dict[str, Any]:

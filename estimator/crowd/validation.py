@@ -171,3 +171,18 @@ def kinds_vs_destinations(
         )
         out[kind] = result.to_dict()
     return out
+
+
+def mirrored_motion(forward, backward) -> dict[str, float | int]:
+    """Of the pedestrians two windows both track (each ``(ids, MemberMotion)``, one of the
+    recording and one of it played backwards): the share whose entry became an exit, and
+    whose exit became an entry."""
+    (ids, ahead), (ids_back, back) = forward, backward
+    common, here, there = np.intersect1d(ids, ids_back, return_indices=True)
+    if common.size == 0:
+        raise ValueError("the two windows track no pedestrian in common")
+    return {
+        "common": int(common.size),
+        "entry_became_exit": float((ahead.enters[here] == back.exits[there]).mean()),
+        "exit_became_entry": float((ahead.exits[here] == back.enters[there]).mean()),
+    }

@@ -12,8 +12,8 @@ from sklearn.metrics import adjusted_rand_score
 
 from estimator.crowd import CrowdSettings
 from estimator.crowd.protocol import choose
-from estimator.crowd.regions import member_motion
-from estimator.crowd.report import analyse
+from estimator.crowd.report import analyse, window_motion
+from estimator.crowd.validation import mirrored_motion
 from swarm.cli import main
 from swarm.wire.tracks import (
     load_tracks,
@@ -140,17 +140,11 @@ def test_time_reversed_mirrors_the_window_and_each_pedestrians_entry_and_exit(
     assert "exit" in kinds_of(result)  # the original's entries now leave
     # The sets are the estimator's at the window's first bin, which is now the other end
     # (docs/crowd.md); what must mirror is each pedestrian's motion.
-    motions = []
-    for tracks in (hotel, load_tracks(tmp_path / "reversed")):
-        choice = choose(tracks, CrowdSettings(), "auto")
-        analysed = analyse(tracks, choice, online=False)
-        fit = analysed["_fit"]
-        motions.append((fit.ids, member_motion(fit.window, analysed["_scene"], choice.settings)))
-    (ids, forward), (ids_back, backward) = motions
-    common, here, there = np.intersect1d(ids, ids_back, return_indices=True)
-    assert common.size > 100
-    assert (forward.enters[here] == backward.exits[there]).mean() > 0.9
-    assert (forward.exits[here] == backward.enters[there]).mean() > 0.9
+    motions = [window_motion(t, choose(t, CrowdSettings(), "auto"))
+               for t in (hotel, load_tracks(tmp_path / "reversed"))]  # fmt: skip
+    mirrored = mirrored_motion(*motions)
+    assert mirrored["common"] > 100
+    assert mirrored["entry_became_exit"] > 0.9 and mirrored["exit_became_entry"] > 0.9
 
 
 def test_a_scene_built_to_mirror_gives_the_same_sets_with_kinds_swapped():

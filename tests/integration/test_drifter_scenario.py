@@ -3,10 +3,8 @@ buoys of a real `swarm up` (router, world, observer, fusion, two `swarm drifter`
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from support import RunningProcess, pick_free_port, swarm_command, tcp_endpoint
+from support import pick_free_port, run_scenario, tcp_endpoint
 
 pytestmark = pytest.mark.integration
 
@@ -50,13 +48,7 @@ ready = "drifter d2 ready"
 def test_drifters_run_from_a_scenario_and_the_fusion_tracks_them(tmp_path):
     scenario = tmp_path / "drifters.toml"
     scenario.write_text(SCENARIO.format(router=tcp_endpoint(pick_free_port())))
-    summary_file = tmp_path / "summary.json"
-    up = RunningProcess(
-        swarm_command("up", str(scenario), "--summary", str(summary_file)), name="swarm up"
-    )
-    code = up.wait(120.0)
-    assert code == 0, up.output[-4000:]
-    summary = json.loads(summary_file.read_text())
+    summary = run_scenario(scenario, 120.0)
     by_name = {p["name"]: p for p in summary["processes"]}
     assert by_name["drifter-1"]["exit_code"] == 0 and by_name["drifter-2"]["exit_code"] == 0
     stats = summary["fusion"]["stats"]

@@ -4,14 +4,13 @@ gives the same coherent sets live as the estimator gives offline on the file."""
 
 from __future__ import annotations
 
-import json
 import queue
 import time
 
 import numpy as np
 import pytest
 from sklearn.metrics import adjusted_rand_score
-from support import DEFAULT_TIMEOUT, RunningProcess, pick_free_port, swarm_command, tcp_endpoint
+from support import DEFAULT_TIMEOUT, pick_free_port, run_scenario, swarm_command, tcp_endpoint
 
 from estimator import OnlineCoherentSets
 from robots.flows import DoubleGyre, advect, uniform_particles
@@ -117,13 +116,7 @@ def test_a_scenario_names_a_recording_instead_of_a_world(tmp_path, gyre_csv):
     (tmp_path / "gyre.csv").write_bytes(path.read_bytes())
     scenario = tmp_path / "recorded.toml"
     scenario.write_text(SCENARIO.format(router=tcp_endpoint(pick_free_port())))
-    summary_file = tmp_path / "summary.json"
-    up = RunningProcess(
-        swarm_command("up", str(scenario), "--summary", str(summary_file)), name="swarm up"
-    )
-    code = up.wait(150.0)
-    assert code == 0, up.output[-4000:]
-    summary = json.loads(summary_file.read_text())
+    summary = run_scenario(scenario, 150.0)
     assert summary["ended_by"] == "done"
     by_name = {p["name"]: p for p in summary["processes"]}
     assert by_name["observer/tank-cam"]["exit_code"] == 0

@@ -12,7 +12,13 @@ from support.network import (
     pick_free_udp_port,
     tcp_endpoint,
 )
-from support.processes import DEFAULT_TIMEOUT, REPO_ROOT, RunningProcess, swarm_command
+from support.processes import (
+    DEFAULT_TIMEOUT,
+    REPO_ROOT,
+    RunningProcess,
+    run_scenario,
+    swarm_command,
+)
 
 __all__ = [
     "DEFAULT_TIMEOUT",
@@ -22,6 +28,7 @@ __all__ = [
     "pick_free_port",
     "pick_free_ports",
     "pick_free_udp_port",
+    "run_scenario",
     "swarm_command",
     "tcp_endpoint",
 ]

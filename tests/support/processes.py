@@ -153,3 +153,16 @@ class RunningProcess:
     def kill(self) -> int:
         """SIGKILL: the process gets no chance to clean up (as a crash)."""
         return self.stop(signal.SIGKILL)
+
+
+def run_scenario(scenario: Path, timeout: float, *args: str) -> dict:
+    """``swarm up SCENARIO --summary`` run to its end; its summary (the run must exit 0)."""
+    import json
+
+    summary_file = scenario.with_suffix(".summary.json")
+    up = RunningProcess(
+        swarm_command("up", str(scenario), "--summary", str(summary_file), *args), name="swarm up"
+    )
+    code = up.wait(timeout)
+    assert code == 0, up.output[-4000:]
+    return json.loads(summary_file.read_text())
