@@ -3,6 +3,7 @@ regions by set, and the online estimate over time beside it."""
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -24,15 +25,14 @@ def draw_figure(result: dict[str, Any], sequence, path: Path) -> None:
     fit: CrowdFit = result["_fit"]
     regions: list[Region] = result["_regions"]
     online = result.get("_online")
-    fig = plt.figure(figsize=(11, 8.5), layout="constrained")
-    grid = fig.add_gridspec(2, 2, width_ratios=(1.0, 1.25))
+    # The scene alone when there is no online estimate to show beside it.
+    fig = plt.figure(figsize=(11, 8.5) if online else (7.5, 9.5), layout="constrained")
+    grid = fig.add_gridspec(2, 2, width_ratios=(1.0, 1.25)) if online else fig.add_gridspec(1, 1)
     ax = fig.add_subplot(grid[:, 0])
     _draw_scene(ax, fit, regions, result["_scene"], sequence)
     if online:
         axes = fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[1, 1])
         _draw_online(*axes, online, result["online"]["series"])
-    else:
-        fig.add_subplot(grid[:, 1]).axis("off")
     w = result["window"]
     title = (
         f"{result['data']} ({result['protocol']['name']} protocol): {result['pedestrians']} "
@@ -48,7 +48,8 @@ def draw_figure(result: dict[str, Any], sequence, path: Path) -> None:
             f"waiting sets {_pct(near['waiting']['fraction'])} "
             f"(chance {_pct(near['waiting']['chance'])})"
         )
-    fig.suptitle(title, fontsize=10)
+    width = 120 if online else 75  # characters that fit across the canvas at fontsize 10
+    fig.suptitle("\n".join(textwrap.fill(line, width) for line in title.split("\n")), fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
