@@ -54,6 +54,8 @@ ZENOH_FREE = (
     "estimator.crowd.regions",
     "estimator.crowd.monitor",
     "estimator.crowd.validation",
+    "estimator.crowd.protocol",
+    "estimator.crowd.report",
     "robots.mission_runner",
     "robots.mavlink_vehicle",
     "planner.strategy",
@@ -67,6 +69,13 @@ ZENOH_FREE = (
     "swarm.wire.mavlink",
     "swarm.wire.signing",
     "swarm.wire.roles",
+    "swarm.wire.tracks.model",
+    "swarm.wire.tracks.timing",
+    "swarm.wire.tracks.formats",
+    "swarm.wire.tracks.auxiliary",
+    "swarm.wire.tracks.read",
+    "swarm.wire.tracks.write",
+    "swarm.wire.tracks.perturb",
 )
 
 
