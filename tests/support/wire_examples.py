@@ -24,7 +24,8 @@ def _schemas():
     return S
 
 
-def _sets(S, **overrides):
+def sets_example(**overrides):
+    """A small CoherentSets with a NaN row and two sources; ``overrides`` replace fields."""
     fields = dict(
         t=12.5,
         step=40,
@@ -37,7 +38,7 @@ def _sets(S, **overrides):
         source_stamps={"observer/o1": 1_700_000_000.1, "glider/g1": 1_700_000_000.0},
         positions=[[0.0, 1.0], [NAN, NAN], [2.0, 0.5], [1.0, 1.0]],
     )
-    return S.CoherentSets(**{**fields, **overrides})
+    return _schemas().CoherentSets(**{**fields, **overrides})
 
 
 def message_examples() -> dict[str, bytes]:
@@ -64,11 +65,11 @@ def message_examples() -> dict[str, bytes]:
         "glider_fix_no_velocity": S.GliderFix(
             glider="g-2", seq=12, t=3.25, stamp=2.5, position=(0.25, 0.75), velocity=(NAN, NAN)
         ),
-        "coherent_sets": _sets(S),
-        "coherent_sets_no_positions": _sets(S, positions=None, source_stamps={}),
+        "coherent_sets": sets_example(),
+        "coherent_sets_no_positions": sets_example(positions=None, source_stamps={}),
         "sets_query": S.SetsQuery(points=[[0.5, 0.5], [1.5, 0.25]]),
         "sets_query_empty": S.SetsQuery(),
-        "sets_reply": S.SetsReply(sets=_sets(S), labels=[1, 0]),
+        "sets_reply": S.SetsReply(sets=sets_example(), labels=[1, 0]),
         "sets_reply_none": S.SetsReply(sets=None),
         "mission_status": S.MissionStatus(
             boat="1",

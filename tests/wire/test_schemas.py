@@ -12,6 +12,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from support.wire_examples import sets_example
 
 from swarm.wire import schemas as S
 from swarm.wire.schemas import (
@@ -26,22 +27,6 @@ from swarm.wire.schemas import (
 
 NAN = float("nan")
 INF = float("inf")
-
-
-def sets_example(**overrides) -> CoherentSets:
-    fields = dict(
-        t=12.5,
-        step=40,
-        ids=[10, 11, 12, 13],
-        labels=[0, 0, 1, 1],
-        eigenvalues=[1.0, 0.93],
-        n_sets=2,
-        n_observed=3,
-        stamp=1_700_000_000.25,
-        source_stamps={"observer/o1": 1_700_000_000.1, "glider/g1": 1_700_000_000.0},
-        positions=[[0.0, 1.0], [NAN, NAN], [2.0, 0.5], [1.0, 1.0]],
-    )
-    return CoherentSets(**{**fields, **overrides})
 
 
 EXAMPLES = {
