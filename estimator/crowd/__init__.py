@@ -12,7 +12,6 @@ from estimator.crowd.binning import (
     BinAccumulator,
     CrowdWindow,
     bin_of,
-    frames_of,
     sequence_window,
     window_from_bins,
 )
@@ -34,7 +33,6 @@ __all__ = [
     "bin_of",
     "first_positions",
     "fit_window",
-    "frames_of",
     "group_agreement",
     "hold_filled",
     "matched_labels",

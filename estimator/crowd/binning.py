@@ -217,7 +217,7 @@ def sequence_window(sequence, settings: CrowdSettings) -> CrowdWindow:
         sample_tolerance=0.5 * sequence.dt,
     )
     lo, hi = first * bin_seconds, (first + settings.steps) * bin_seconds
-    for t, ids, positions in frames_of(sequence):
+    for t, ids, positions in sequence.snapshots():
         if t < lo - _BIN_EPS * bin_seconds:
             continue
         if bin_of(t, bin_seconds) >= first + settings.steps:
@@ -237,9 +237,3 @@ def _pad_window(window: CrowdWindow, first_bin: int, steps: int) -> CrowdWindow:
     offset = int(window.bins[0]) - first_bin
     positions[offset : offset + window.n_steps] = window.positions
     return dataclasses.replace(window, bins=numbers, positions=positions)
-
-
-def frames_of(tracks):
-    """``(t, ids, positions)`` of each distinct time of a recording, in time order."""
-    for t, rows in tracks.instants():
-        yield t, tracks.ids[rows], tracks.positions[rows]

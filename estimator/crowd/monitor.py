@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from estimator.checks import positive_number
-from estimator.crowd.binning import BinAccumulator, frames_of
+from estimator.crowd.binning import BinAccumulator
 from estimator.crowd.fit import CrowdFit, fit_window
 from estimator.crowd.settings import CrowdSettings
 
@@ -107,7 +107,7 @@ def online_estimates(sequence, settings: CrowdSettings) -> list[CrowdEstimate]:
     publish if it never fell behind)."""
     monitor = CrowdMonitor(settings, sequence.dt)
     out: list[CrowdEstimate] = []
-    for t, ids, positions in frames_of(sequence):
+    for t, ids, positions in sequence.snapshots():
         if monitor.add(t, ids, positions):
             estimate = monitor.estimate()
             if estimate is not None:

@@ -72,8 +72,7 @@ def record_replayed_truth(recorder: Recorder, replay: ReplaySpec) -> None:
     except (ValueError, OSError) as exc:
         log.warning("cannot read the replayed recording again: %s", exc)
         return
-    instants = tracks.instants()
-    recorder.add_recording((t, tracks.ids[rows], tracks.positions[rows]) for t, rows in instants)
+    recorder.add_recording(tracks.snapshots())
 
 
 def read_stats(path: Path) -> dict[str, Any] | None:

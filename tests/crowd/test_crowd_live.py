@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from support import swarm_command
 
-from estimator.crowd import CrowdMonitor, CrowdSettings, frames_of
+from estimator.crowd import CrowdMonitor, CrowdSettings
 from swarm.app.scenario import load as load_scenario
 from swarm.app.scenario import plan
 from swarm.wire import keys, schemas
@@ -65,7 +65,7 @@ def test_replay_to_live_regions_equals_the_offline_protocol(
     assert crowd.wait(30.0) == 0
 
     result = json.loads(out.read_text())
-    frames = [f for f in frames_of(hotel) if f[0] < END]
+    frames = [f for f in hotel.snapshots() if f[0] < END]
     assert result["stats"]["batches"] == len(frames)
     assert result["stats"]["late"] == 0
     assert result["stats"]["rejected"] == {"not_msgpack": 1}

@@ -16,7 +16,6 @@ from estimator.crowd import (
     bin_of,
     first_positions,
     fit_window,
-    frames_of,
     hold_filled,
     matched_labels,
     online_estimates,
@@ -220,7 +219,7 @@ def test_hotel_protocol_tracks_everyone_in_the_window(hotel, hotel_table):
 
 def test_online_estimate_forgets_and_equals_a_monitor_fed_at_once(hotel):
     settings = CrowdSettings(window=10)
-    part = [f for f in frames_of(hotel) if f[0] < 120.0]
+    part = [f for f in hotel.snapshots() if f[0] < 120.0]
     monitor = CrowdMonitor(settings, hotel.dt)
     estimates = []
     for t, ids, positions in part:

@@ -49,9 +49,8 @@ def offline_sets(path):
     """The estimator on the file as read back: every instant, in time order."""
     recording = load_tracks(path)
     estimator = OnlineCoherentSets(**ESTIMATOR)
-    for _, rows in recording.instants():
-        order = np.argsort(recording.ids[rows])
-        estimator.partial_fit(recording.positions[rows][order])
+    for _, _, positions in recording.snapshots():  # rows of a time are in id order
+        estimator.partial_fit(positions)
     return recording, estimator
 
 

@@ -158,6 +158,12 @@ class Tracks:
         groups = np.split(np.arange(self.times.size), cuts)
         return [(float(self.times[rows[0]]), rows) for rows in groups]
 
+    def snapshots(self):
+        """``(t, ids, positions)`` of each distinct time, in order: what an observer of the
+        recording reports."""
+        for t, rows in self.instants():
+            yield t, self.ids[rows], self.positions[rows]
+
     def bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
         """``((xmin, xmax), (ymin, ymax))`` of every position."""
         lo, hi = self.positions.min(axis=0), self.positions.max(axis=0)
