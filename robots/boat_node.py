@@ -17,24 +17,21 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import select
 import threading
 import time
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from contextlib import ExitStack
 from typing import TYPE_CHECKING
 
 from robots import boat
 from robots.boat import BoatLimits, BoatState
+from robots.boat_links import MavutilPort, UdpPort, ZenohPort, open_port
 from robots.flows import FLOW_NAMES, Flow, make_flow
 from robots.mavlink_vehicle import MavlinkVehicle, Outbound, VehicleConfig
 from robots.mission_runner import GeoOrigin
 from swarm.wire import keys
-from swarm.wire.links import Codec, connect
 from swarm.wire.mavlink import Message, default_system_id, mavlink
-from swarm.wire.session import undeclare
 from swarm.wire.signing import load_key
 
 if TYPE_CHECKING:
@@ -80,104 +77,6 @@ def accounting_messages(vehicle: MavlinkVehicle, now: float, state: BoatState) -
         mavlink.MAVLink_named_value_float_message(ms, name.encode(), value)
         for name, value in zip(ACCOUNTING_NAMES, values, strict=True)
     ]
-
-
-# --------------------------------------------------------------------------------------
-# Links of the process.
-
-
-class MavutilPort:
-    """A pymavlink URL, read without blocking."""
-
-    def __init__(self, url: str, system: int, component: int, signing_key=None):
-        self.name = url
-        self.connection = connect(url, system, component, signing_key=signing_key)
-        self.fd: int | None = getattr(self.connection, "fd", None)
-        self.bad = 0
-
-    def receive(self) -> list[Message]:
-        messages: list[Message] = []
-        for _ in range(1000):  # bounded: a flood cannot starve the simulation
-            try:
-                msg = self.connection.recv_msg()
-            except Exception as exc:  # OSError, or pymavlink choking on bytes: never fatal
-                log.warning("%s: receive failed: %s", self.name, exc)
-                self.bad += 1
-                break
-            if msg is None:
-                break
-            if msg.get_type() == "BAD_DATA":
-                self.bad += 1
-                continue
-            messages.append(msg)
-        return messages
-
-    def send(self, msg: Message) -> None:
-        try:
-            self.connection.mav.send(msg)
-        except OSError as exc:  # no route, peer gone: telemetry is best effort
-            log.debug("%s: send failed: %s", self.name, exc)
-
-    def close(self) -> None:
-        self.connection.close()
-
-
-class ZenohPort:
-    """The boat's MAVLink keys on zenoh. The subscriber callback only queues the bytes and
-    wakes the main loop through a pipe; decoding happens there."""
-
-    name = "zenoh"
-
-    def __init__(
-        self, session: zenoh.Session, boat_id: str, system: int, component: int, signing_key=None
-    ):
-        self.codec = Codec(system, component, signing_key=signing_key)
-        self._decoder = Codec(system, component)
-        self._inbox: deque[bytes] = deque(maxlen=10_000)
-        self._wake_read, self._wake_write = os.pipe()
-        os.set_blocking(self._wake_read, False)
-        os.set_blocking(self._wake_write, False)
-        self.fd: int | None = self._wake_read
-        self._lock = threading.Lock()
-        self._publisher = session.declare_publisher(keys.boat_mavlink_out_key(boat_id))
-        self._subscriber = session.declare_subscriber(
-            keys.boat_mavlink_in_key(boat_id), self._on_sample
-        )
-
-    @property
-    def bad(self) -> int:
-        return self._decoder.bad_frames
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._inbox.append(sample.payload.to_bytes())
-        try:
-            os.write(self._wake_write, b"x")
-        except (BlockingIOError, OSError):
-            pass  # the pipe is full: the loop is awake anyway
-
-    def receive(self) -> list[Message]:
-        try:
-            while os.read(self._wake_read, 4096):
-                pass
-        except (BlockingIOError, OSError):
-            pass
-        messages: list[Message] = []
-        while self._inbox:
-            messages.extend(self._decoder.decode_sample(self._inbox.popleft()))
-        return messages
-
-    def send(self, msg: Message) -> None:
-        with self._lock:
-            data = self.codec.encode(msg)
-        try:
-            self._publisher.put(data)
-        except Exception as exc:  # a closing session
-            log.debug("zenoh: send failed: %s", exc)
-
-    def close(self) -> None:
-        undeclare(self._subscriber, self._publisher)
-        os.close(self._wake_read)
-        os.close(self._wake_write)
 
 
 # --------------------------------------------------------------------------------------
@@ -337,10 +236,12 @@ def serve(
     from swarm.wire.session import SessionError, StopSignal, open_session
 
     with StopSignal(event=stop) as stopper, ExitStack() as stack:
-        ports: list[MavutilPort | ZenohPort] = []
+        ports: list[MavutilPort | UdpPort | ZenohPort] = []
         for url in urls:
             try:
-                port = MavutilPort(url, config.system_id, config.component_id, config.signing_key)
+                port: MavutilPort | UdpPort | ZenohPort = open_port(
+                    url, config.system_id, config.component_id, config.signing_key
+                )
             except Exception as exc:  # OSError, ValueError, serial errors
                 log.error("cannot open MAVLink link %r: %s", url, exc)
                 return 1
@@ -369,7 +270,7 @@ def serve(
         vehicle = MavlinkVehicle(config, boot_time=time.monotonic())
         if config.signing_key is not None:
             log.info("MAVLink 2 signing on (key %s)", config.signing_key.fingerprint)
-        by_name = {port.name: port for port in ports}
+        by_name: dict[Hashable, MavutilPort | UdpPort | ZenohPort] = {p.name: p for p in ports}
         log.info(
             "boat %s ready (system %d, at (%.2f, %.2f), mavlink %s, zenoh %s)",
             boat_id,
@@ -404,8 +305,10 @@ def serve(
                 stopper.wait(wait)
             now = time.monotonic()
             for port in ports:
-                for msg in port.receive():
-                    dispatch(vehicle.handle(msg, now, port.name))
+                for msg, sender in port.receive():
+                    if vehicle.admit(msg):
+                        port.hold(sender)  # only an admitted sender gets the replies
+                        dispatch(vehicle.handle_admitted(msg, now, port.name))
             dispatch(vehicle.poll(now))
             due = int((now - next_step) // period) + 1 if now >= next_step else 0
             if due > MAX_CATCH_UP:
@@ -417,6 +320,11 @@ def serve(
                 dispatch(out)
                 next_step += period
                 steps += 1
+    dropped = sum(port.dropped for port in ports)
+    if dropped:
+        log.warning(
+            "boat %s dropped %d samples or datagrams it could not keep up with", boat_id, dropped
+        )
     log.info(
         "boat %s stopped at (%.2f, %.2f) t=%.1f s: effort %.4f m^2/s, motors on %.1f s, "
         "%d uploads; bad frames %d; rejected %s",

@@ -169,22 +169,33 @@ class MavlinkVehicle:
     # Incoming.
 
     def handle(self, msg: Message, now: float, link: Hashable | None = None) -> list[Outbound]:
-        """React to one decoded message that came in on ``link``.
+        """React to one decoded message that came in on ``link``: ``admit`` it, then
+        ``handle_admitted``."""
+        return self.handle_admitted(msg, now, link) if self.admit(msg) else []
 
-        With a signing key, a message whose frame is not signed with it (or is a replay) is
-        counted in ``rejections`` under the reason (swarm.wire.signing.REASONS) and ignored.
-        """
+    def admit(self, msg: Message) -> bool:
+        """Whether ``msg`` is to be obeyed: always without a signing key; with one, only if
+        its frame is signed with it and is no replay (else it is counted in ``rejections``
+        under the reason, swarm.wire.signing.REASONS). A link hands its session to the
+        sender of an admitted message only (robots.boat_links)."""
+        if self.verifier is None:
+            return True
+        try:
+            reason = self.verifier.check(msg)
+        except Exception as exc:  # a message without its frame: it cannot be checked
+            reason = f"unverifiable ({exc.__class__.__name__})"
+        if reason is not None:
+            self.rejections.reject(
+                reason, f"{msg.get_type()} from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
+            )
+            return False
+        return True
+
+    def handle_admitted(
+        self, msg: Message, now: float, link: Hashable | None = None
+    ) -> list[Outbound]:
+        """React to a message ``admit`` has let through (it is not checked again)."""
         kind = msg.get_type()
-        if self.verifier is not None:
-            try:
-                reason = self.verifier.check(msg)
-            except Exception as exc:  # a message without its frame: it cannot be checked
-                reason = f"unverifiable ({exc.__class__.__name__})"
-            if reason is not None:
-                self.rejections.reject(
-                    reason, f"{kind} from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
-                )
-                return []
         handler = self._HANDLERS.get(kind)
         if handler is None:
             return []

@@ -45,6 +45,7 @@ class Codec:
     component: int
     bad_frames: int = 0
     signing_key: SigningKey | None = field(default=None, repr=False)
+    oversized: int = 0
     _sink: _Collector = field(default_factory=_Collector, repr=False)
     _pending: bytes = field(default=b"", repr=False)
 
@@ -63,14 +64,32 @@ class Codec:
         return b"".join(self.encode(m) for m in messages)
 
     def decode_sample(self, data: bytes) -> list[Message]:
-        """Decode one self-contained sample (a zenoh payload): frames never span samples,
-        so nothing is carried over from the last one, and a partial frame left at the end
-        is counted bad and dropped rather than waited for."""
-        self._pending = b""
-        out = self.decode(data)
-        if self._pending:
+        """Decode one self-contained sample (a zenoh payload, a UDP datagram): frames never
+        span samples, so nothing is carried over from the last one and every frame in it is
+        taken. A sample over MAX_SAMPLE_BYTES is refused whole (counted in ``oversized``
+        and as one bad frame); junk costs one header check per start byte, never a CRC
+        (see ``_plausible_length``)."""
+        if len(data) > MAX_SAMPLE_BYTES:
+            self.oversized += 1
             self.bad_frames += 1
-            self._pending = b""
+            return []
+        buf = bytes(data)
+        out: list[Message] = []
+        at, skipped = 0, False
+        while (start := _next_marker(buf, at)) >= 0:
+            skipped = skipped or start > at
+            length = _plausible_length(buf, start)
+            msg = None if length is None else self._decode_frame(buf[start : start + length])
+            if msg is None:
+                skipped, at = True, start + 1
+                continue
+            if skipped:
+                self.bad_frames += 1
+                skipped = False
+            out.append(msg)
+            at = start + length  # type: ignore[operator]
+        if skipped or at < len(buf):
+            self.bad_frames += 1
         return out
 
     def decode(self, data: bytes) -> list[Message]:
@@ -127,6 +146,36 @@ class Codec:
 
 
 _MARKERS = (mavlink.PROTOCOL_MARKER_V2, mavlink.PROTOCOL_MARKER_V1)
+
+MAX_FRAME_BYTES = 10 + 255 + 2 + 13
+"""The longest MAVLink 2 frame: header, payload, CRC, signature."""
+MAX_SAMPLE_BYTES = 16 * MAX_FRAME_BYTES
+"""The most one zenoh sample or UDP datagram may carry (16 frames of the longest kind; a
+ground station sends one or a few): anything longer is junk, refused unread."""
+
+# message id -> longest payload (MAVLink 2 trims trailing zeros; MAVLink 1 sends it whole)
+_PAYLOAD_LIMIT = {msg_id: cls.unpacker.size for msg_id, cls in mavlink.mavlink_map.items()}
+
+
+def _plausible_length(buf: bytes, start: int) -> int | None:
+    """The length of the frame at ``start`` if its header could be one we read: flags we
+    know, a known message id, a payload no longer than that message's, and the whole frame
+    in ``buf``. None otherwise; junk fails here, before any CRC is computed."""
+    if buf[start] == mavlink.PROTOCOL_MARKER_V2:
+        if len(buf) - start < 10 or buf[start + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+            return None
+        message_id = buf[start + 7] | buf[start + 8] << 8 | buf[start + 9] << 16
+        signed = buf[start + 2] & mavlink.MAVLINK_IFLAG_SIGNED
+        length = 10 + buf[start + 1] + 2 + (13 if signed else 0)
+    else:
+        if len(buf) - start < 6:
+            return None
+        message_id = buf[start + 5]
+        length = 6 + buf[start + 1] + 2
+    limit = _PAYLOAD_LIMIT.get(message_id)
+    if limit is None or buf[start + 1] > limit or len(buf) - start < length:
+        return None
+    return length
 
 
 def _next_marker(buf: bytes, at: int) -> int:

@@ -50,18 +50,25 @@ class PayloadQueue:
     """A small FIFO mailbox: a zenoh callback puts payloads in, a worker takes them in order.
 
     ``put`` never blocks (an append under a lock), so a subscriber callback that uses it
-    cannot stall the session. At most ``capacity`` payloads wait; a ``put`` into a full
-    queue drops the oldest one, counted in ``dropped`` (the worker is that far behind, and
-    the newest is worth more). Unlike LatestPayload, a payload followed by a newer one
-    before the worker got to it is still taken, as long as the worker keeps up on average.
+    cannot stall the session. At most ``capacity`` payloads, and with ``max_bytes`` at most
+    that many bytes, wait; a ``put`` into a full queue drops the oldest ones, counted in
+    ``dropped`` (the worker is that far behind, and the newest is worth more; a payload
+    larger than ``max_bytes`` on its own is dropped itself). Unlike LatestPayload, a
+    payload followed by a newer one before the worker got to it is still taken, as long as
+    the worker keeps up on average.
     """
 
-    def __init__(self, capacity: int = 4) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
+    def __init__(self, capacity: int = 4, max_bytes: int | None = None) -> None:
+        for name, value in (("capacity", capacity), ("max_bytes", max_bytes)):
+            if value is None and name == "max_bytes":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         self.capacity = capacity
+        self.max_bytes = max_bytes
         self._cond = threading.Condition()
         self._payloads: deque[bytes] = deque()
+        self._bytes = 0
         self.received = 0
         self.dropped = 0
 
@@ -69,13 +76,24 @@ class PayloadQueue:
         with self._cond:
             return len(self._payloads)
 
+    @property
+    def bytes_waiting(self) -> int:
+        with self._cond:
+            return self._bytes
+
     def put(self, payload: bytes) -> None:
         with self._cond:
-            if len(self._payloads) >= self.capacity:
-                self._payloads.popleft()
+            self.received += 1
+            if self.max_bytes is not None and len(payload) > self.max_bytes:
+                self.dropped += 1
+                return
+            while len(self._payloads) >= self.capacity or (
+                self.max_bytes is not None and self._bytes + len(payload) > self.max_bytes
+            ):
+                self._bytes -= len(self._payloads.popleft())
                 self.dropped += 1
             self._payloads.append(payload)
-            self.received += 1
+            self._bytes += len(payload)
             self._cond.notify()
 
     def take(self, timeout: float) -> bytes | None:
@@ -83,7 +101,11 @@ class PayloadQueue:
         with self._cond:
             if not self._payloads:
                 self._cond.wait_for(lambda: bool(self._payloads), timeout)
-            return self._payloads.popleft() if self._payloads else None
+            if not self._payloads:
+                return None
+            payload = self._payloads.popleft()
+            self._bytes -= len(payload)
+            return payload
 
 
 def drain(q: queue.Queue[T]) -> list[T]:
