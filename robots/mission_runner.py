@@ -34,6 +34,9 @@ NAV_LOITER_UNLIM = mavlink.MAV_CMD_NAV_LOITER_UNLIM
 NAV_LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_TIME
 DO_CHANGE_SPEED = mavlink.MAV_CMD_DO_CHANGE_SPEED
 POSITION_COMMANDS = frozenset({NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TIME})
+SUPPORTED_COMMANDS = POSITION_COMMANDS | {DO_CHANGE_SPEED}
+"""What the boat runs; any other command is refused at upload (MAV_MISSION_UNSUPPORTED): a
+mission the boat accepts is one it flies."""
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,8 @@ def item_target(item: MissionItem, origin: GeoOrigin) -> tuple[float, float] | N
 
 def check_item(item: MissionItem) -> int:
     """MAV_MISSION_ACCEPTED, or the MAV_MISSION_RESULT refusing ``item`` at upload."""
+    if item.command not in SUPPORTED_COMMANDS:
+        return mavlink.MAV_MISSION_UNSUPPORTED
     if item.command in POSITION_COMMANDS:
         if item.frame not in GLOBAL_FRAMES | LOCAL_FRAMES:
             return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
@@ -124,10 +129,21 @@ def check_item(item: MissionItem) -> int:
             return mavlink.MAV_MISSION_INVALID_PARAM5_X
         if not math.isfinite(item.y):
             return mavlink.MAV_MISSION_INVALID_PARAM6_Y
+    unsendable = item.unsendable()  # a download must give back what was accepted
+    if unsendable == "x":
+        return mavlink.MAV_MISSION_INVALID_PARAM5_X
+    if unsendable == "y":
+        return mavlink.MAV_MISSION_INVALID_PARAM6_Y
     if item.command in (NAV_WAYPOINT, NAV_LOITER_TIME):
-        if math.isfinite(item.params[0]) and item.params[0] < 0:
+        if not math.isnan(item.params[0]) and item.params[0] < 0:
             return mavlink.MAV_MISSION_INVALID_PARAM1
     return mavlink.MAV_MISSION_ACCEPTED
+
+
+def hold_time(value: float) -> float:
+    """Seconds of a hold or loiter param1: NaN is MAVLink's "unset" (no hold); +inf is a
+    time like any other (the spec's only bound is >= 0), so it lasts for ever."""
+    return 0.0 if math.isnan(value) else value
 
 
 class MissionRunner:
@@ -244,15 +260,12 @@ class MissionRunner:
             self.phase = Phase.HOLDING if item.command == NAV_WAYPOINT else Phase.DRIFTING
         elapsed = state.t - (self._since if self._since is not None else state.t)
         if self.phase is Phase.HOLDING:
-            hold = item.params[0] if math.isfinite(item.params[0]) else 0.0
-            if elapsed >= hold and item.autocontinue:
+            if elapsed >= hold_time(item.params[0]) and item.autocontinue:
                 self._advance(state)
                 return None
             return self._steer(state, target) if target is not None else boat.DRIFT
         # Drifting: a loiter.
-        duration = math.inf if item.command == NAV_LOITER_UNLIM else item.params[0]
-        if not math.isfinite(duration) and item.command != NAV_LOITER_UNLIM:
-            duration = 0.0
+        duration = math.inf if item.command == NAV_LOITER_UNLIM else hold_time(item.params[0])
         if elapsed >= duration and item.autocontinue:
             self._advance(state)
             return None

@@ -188,6 +188,17 @@ class MissionItem:
             self.current, self.autocontinue,
         )  # fmt: skip
 
+    def unsendable(self) -> str | None:
+        """``"x"`` or ``"y"`` if that coordinate cannot travel back as MISSION_ITEM_INT
+        (scaled, it overflows int32: local x = 3e38 m); None if the item can be sent."""
+        scale = _scale(self.frame)
+        for name in ("x", "y"):
+            try:
+                _to_int32(getattr(self, name), scale, name)
+            except ValueError:
+                return name
+        return None
+
     def to_message_int(
         self, target_system: int = 0, target_component: int = 0
     ) -> mavlink.MAVLink_mission_item_int_message:

@@ -488,12 +488,13 @@ def test_a_drift_from_here_in_a_global_frame(vehicle):
 
 
 def test_unsupported_commands_are_skipped_when_run(vehicle, caplog):
-    gcs = Gcs(vehicle)
+    """An upload refuses them (tests/robots/test_mission_checks.py); a mission loaded
+    into the runner directly skips them."""
     items = [
         MissionItem(0, 2, mavlink.MAV_CMD_DO_SET_SERVO, (1, 1500, 0, 0), 0, 0, 0),
         MissionItem(1, 1, 16, (0, 0, 0, 0), 1.0, 1.0, 0),
     ]
-    upload(gcs, items)
+    vehicle.runner.load(items)
     _, sent = run_mission(vehicle, BoatState(1.0, 1.0), STILL, 0.2)
     assert [m.seq for m in sent if m.get_type() == "MISSION_ITEM_REACHED"] == [1]
     assert "command 183 is not supported" in caplog.text
