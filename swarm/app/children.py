@@ -1,7 +1,9 @@
 """The OS processes a launcher supervises: one (:class:`Child`) and groups of them.
 
 A Child runs one ProcessPlan in a session of its own (a Ctrl-C in the terminal reaches
-only its launcher), unbuffered and with the repository on its PYTHONPATH; a thread reads
+only its launcher), unbuffered and with the repository on its PYTHONPATH, and on Linux
+with a parent-death signal: a launcher killed with SIGKILL takes its children with it
+(``die_with_parent``); a thread reads
 its output, writes each line to a :class:`LineSink` prefixed with the process's name and
 matches the plan's ready and done lines. ``wait_ready``, ``stop_group`` and ``kill_all``
 act on several at once: ``swarm up`` (swarm.app.launcher) and ``swarm bench soak`` share
@@ -10,6 +12,8 @@ them.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
 import re
@@ -27,6 +31,41 @@ log = logging.getLogger(__name__)
 
 POLL = 0.05  # seconds between checks of a group's state
 KILL_WAIT = 5.0  # seconds to wait after SIGKILL (and after SIGTERM, at most)
+
+
+PR_SET_PDEATHSIG = 1  # prctl(2)
+
+
+def _prctl() -> Callable[..., int] | None:
+    """libc's prctl, looked up once here, before any fork; None where there is none."""
+    if not os.uname().sysname == "Linux":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _prctl()
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes the child get SIGKILL when its parent dies, however it
+    dies (the launcher's own stop cannot run after a SIGKILL, and the child's own session
+    keeps it from the terminal's signals). Linux ties that signal to the parent *thread*:
+    a Child must be started by a thread that outlives it (the launcher's main thread).
+    None where prctl is missing: children then outlive a killed launcher."""
+    if _PRCTL is None:
+        return None
+    prctl, parent = _PRCTL, os.getpid()
+
+    def preexec() -> None:  # runs in the child between fork and exec: nothing else here
+        prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before prctl took hold
+            os._exit(1)
+
+    return preexec
 
 
 class Stop(Protocol):
@@ -86,6 +125,7 @@ class Child:
             errors="replace",
             bufsize=1,
             start_new_session=True,
+            preexec_fn=die_with_parent(),
         )
         if self._ready_re is None:
             self._mark_ready()
