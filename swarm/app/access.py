@@ -1,11 +1,14 @@
 """The router's access control for a secure deployment, made from the role table.
 
-Everything is denied unless granted (docs/security.md): anyone with a certificate of the
-CA may read ``fleet/**``; each process may declare its own presence and write and serve
-its own keys ``fleet/<role>/<id>/**``; a role's entry in swarm.wire.roles grants what it
-writes or serves beyond them (the world's truth, the fusion's sets and query, the
-planner's missions) and what it may not write (a boat's own ``mavlink/in``); a router may
-do everything. Enforcement is the router's, so a secure deployment is clients of routers
+Everything is denied unless granted (README, "Security"): anyone with a certificate of
+the CA may watch the presence tokens; each process may declare its own presence and
+read, write and serve its own keys ``fleet/<role>/<id>/**``; it may read (subscribe,
+query) only what its role subscribes to (``swarm.wire.roles.reads``: an observer the
+world's truth, the fusion the sensors and their histories, the planner the sets and its
+boats' telemetry, the monitor everything, a boat nothing more); a role's entry grants
+what it writes or serves beyond its keys (the world's truth, the fusion's sets and query,
+the planner's missions) and what it may not write (a boat's own ``mavlink/in``); a router
+may do everything. Enforcement is the router's, so a secure deployment is clients of routers
 that hold the same rules.
 """
 
@@ -37,7 +40,8 @@ MESSAGES = (
     LIVELINESS_SUBSCRIBE,
     LIVELINESS_QUERY,
 )
-READ = (SUBSCRIBE, QUERY, LIVELINESS_SUBSCRIBE, LIVELINESS_QUERY)
+READ = (SUBSCRIBE, QUERY)
+WATCH = (LIVELINESS_SUBSCRIBE, LIVELINESS_QUERY)
 WRITE = (PUT, DELETE)
 SERVE = (QUERYABLE, REPLY)
 
@@ -63,20 +67,30 @@ def service_grants(identity: Identity) -> dict[tuple[str, ...], tuple[str, ...]]
     return grants
 
 
+def reads(identity: Identity) -> tuple[str, ...]:
+    """Key expressions ``identity`` may subscribe to and query: its own keys, and what its
+    role subscribes to (swarm.wire.roles.reads; a role not in the table: nothing more)."""
+    role = roles.ROLES.get(identity.role)
+    return (own_keys(identity), *(() if role is None else roles.reads(role)))
+
+
 def access_control(identities: Iterable[Identity]) -> dict[str, Any]:
     """The router's ``access_control`` config for these identities (see the module doc)."""
     everything = f"{keys.ROOT}/**"
     rules: list[dict[str, Any]] = [
         _rule("forward", "allow", "egress", MESSAGES, [everything]),
-        _rule("read", "allow", "ingress", READ, [everything]),
+        _rule("watch presence", "allow", "ingress", WATCH, [keys.ALL_PRESENCE]),
     ]
     subjects: list[dict[str, Any]] = [{"id": "anyone"}]
-    policies: list[dict[str, Any]] = [{"rules": ["forward", "read"], "subjects": ["anyone"]}]
+    policies: list[dict[str, Any]] = [
+        {"rules": ["forward", "watch presence"], "subjects": ["anyone"]}
+    ]
     for identity in unique_identities(identities):
         name = identity.common_name
         mine = [
             _rule(f"{name}: presence", "allow", "ingress", (TOKEN,), [_presence(identity)]),
             _rule(f"{name}: own keys", "allow", "ingress", (*WRITE, *SERVE), [own_keys(identity)]),
+            _rule(f"{name}: reads", "allow", "ingress", READ, list(reads(identity))),
         ]
         for i, (messages, exprs) in enumerate(service_grants(identity).items()):
             mine.append(_rule(f"{name}: service {i}", "allow", "ingress", messages, exprs))

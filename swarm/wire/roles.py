@@ -2,8 +2,9 @@
 
 A role is a presence role (``fleet/presence/<role>/<id>``), the first chunk of the keys
 its processes own (``fleet/<role>/<id>/**``) and the role of their certificates. Its entry
-says which ``swarm`` command runs it, what it may write beyond its own keys (the router's
-access control is made from that), and, for a sensor, what it publishes for the fusion.
+says which ``swarm`` command runs it, what it may write beyond its own keys and what it
+subscribes to or queries (the router's access control is made from both: ``reads``), and,
+for a sensor, what it publishes for the fusion.
 The CLI, the scenario files, the certificates, the fusion and the benchmarks all read this
 table; adding a robot kind is one module plus one entry here (CONTRIBUTING.md).
 """
@@ -69,6 +70,10 @@ class Role:
     # (why, key pattern with {id} for its own id) it may not write, whatever else allows it
     denied: tuple[tuple[str, str], ...] = ()
     forwards_everything: bool = False  # a router relays every message of the fleet
+    # key expressions it subscribes to or queries beyond its own keys and the presence
+    # tokens; a sensor's truth and the fusion's sources are added by ``reads``
+    subscribes: tuple[str, ...] = ()
+    fuses: bool = False  # subscribes to every sensor role's channel and asks its history
 
     def denied_keys(self, process_id: str) -> tuple[tuple[str, str], ...]:
         return tuple((why, pattern.format(id=process_id)) for why, pattern in self.denied)
@@ -78,6 +83,9 @@ OBSERVATIONS = Source(
     keys.OBSERVATIONS, keys.OBSERVER_HISTORY, schemas.ObservationBatch, "observer", "observations"
 )
 GLIDER_FIXES = Source(keys.GLIDER_FIX, keys.GLIDER_HISTORY, schemas.GliderFix, "glider", "fixes")
+
+PUBLIC = (keys.FUSION_SETS_KEY, keys.FUSION_QUERY_KEY, keys.ALL_CROWD_REGIONS)
+"""What the swarm makes for outside clients: the sets, their query, the crowd's regions."""
 
 _ROLES = (
     Role(
@@ -131,12 +139,14 @@ _ROLES = (
         module="estimator.services.fusion_cli",
         writes=(keys.FUSION_SETS_KEY,),
         serves=(keys.FUSION_QUERY_KEY,),
+        fuses=True,
     ),
     Role(
         "crowd",
         "live crowd regions from observations, with forgetting",
         command="crowd-live",
         module="estimator.services.crowd_live_cli",
+        subscribes=(keys.ALL_OBSERVATIONS,),
     ),
     Role(
         "planner",
@@ -144,9 +154,18 @@ _ROLES = (
         command="planner",
         module="planner.node",
         writes=(keys.BOAT_MAVLINK_IN.wildcard(), keys.ALL_MISSION_STATUS),
+        subscribes=(keys.FUSION_SETS_KEY, keys.FUSION_QUERY_KEY, keys.ALL_BOATS_OUT),
     ),
-    Role("monitor", "the launcher's read-only client (summary, evaluation)"),
-    Role("process", "a scenario's extra process that names no role of its own"),
+    Role(
+        "monitor",
+        "the launcher's read-only client (summary, evaluation)",
+        subscribes=(f"{keys.ROOT}/**",),
+    ),
+    Role(
+        "process",
+        "a scenario's extra process that names no role of its own",
+        subscribes=PUBLIC,
+    ),
 )
 
 ROLES: dict[str, Role] = {role.name: role for role in _ROLES}
@@ -163,6 +182,23 @@ def role(name: str) -> Role:
 def sources() -> Iterator[Role]:
     """The roles whose messages the fusion fuses, in table order."""
     return (r for r in ROLES.values() if r.source is not None)
+
+
+def reads(role: Role) -> tuple[str, ...]:
+    """Key expressions the processes of ``role`` subscribe to or query beyond their own
+    keys and the presence tokens: what its certificate may read. A sensor role's process
+    (robots.sensors.serve_sensor) subscribes to the world's truth; the fusion to every
+    sensor role's channel, and it asks their histories when it resumes."""
+    if role.forwards_everything:
+        return (f"{keys.ROOT}/**",)
+    found = list(role.subscribes)
+    if role.source is not None:
+        found.append(keys.WORLD_TRUTH_KEY)
+    if role.fuses:
+        for sensor in sources():
+            assert sensor.source is not None
+            found += [sensor.source.channel.wildcard(), sensor.source.history.wildcard()]
+    return tuple(dict.fromkeys(found))
 
 
 def source_roles() -> tuple[str, ...]:

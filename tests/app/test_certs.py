@@ -290,7 +290,9 @@ def test_only_the_fusion_publishes_sets_and_serves_queries(acl):
         assert allowed(acl, name, "put", keys.FUSION_SETS_KEY) is can, name
         assert allowed(acl, name, "declare_queryable", keys.FUSION_QUERY_KEY) is can, name
         assert allowed(acl, name, "reply", keys.FUSION_QUERY_KEY) is can, name
-        assert allowed(acl, name, "query", keys.FUSION_QUERY_KEY), name  # anyone may ask
+    for name in ("planner/planner", "monitor/launcher"):  # those whose role asks it
+        assert allowed(acl, name, "query", keys.FUSION_QUERY_KEY), name
+    assert not allowed(acl, "boat/1", "query", keys.FUSION_QUERY_KEY)
 
 
 def test_only_the_planner_sends_to_boats(acl):
@@ -304,20 +306,52 @@ def test_only_the_planner_sends_to_boats(acl):
     assert not allowed(acl, "planner/planner", "put", keys.boat_mavlink_out_key("1"))
 
 
-def test_anyone_of_the_ca_may_read_and_receive(acl):
-    for name in ("monitor/launcher", "observer/south", "someone/else"):
-        for message, key in (
-            ("declare_subscriber", "fleet/**"),
-            ("declare_liveliness_subscriber", keys.ALL_PRESENCE),
-            ("liveliness_query", keys.ALL_PRESENCE),
-            ("query", keys.ALL_OBSERVER_HISTORY),
-        ):
-            assert allowed(acl, name, message, key), (name, message)
+def test_anyone_of_the_ca_may_watch_presence_and_receive(acl):
+    for name in ("monitor/launcher", "observer/south", "boat/1", "someone/else"):
+        for message in ("declare_liveliness_subscriber", "liveliness_query"):
+            assert allowed(acl, name, message, keys.ALL_PRESENCE), (name, message)
         for message in access.MESSAGES:
             assert allowed(acl, name, message, keys.FUSION_SETS_KEY, flow="egress")
     for message in ("put", "liveliness_token", "declare_queryable"):
         assert not allowed(acl, "monitor/launcher", message, keys.FUSION_SETS_KEY)
         assert not allowed(acl, "someone/else", message, keys.presence_key("someone", "else"))
+
+
+READS = {  # certificate -> (keys it must read, keys it must not)
+    "boat/1": (
+        [keys.boat_mavlink_in_key("1")],
+        [keys.observer_history_key("south"), keys.ALL_OBSERVATIONS, keys.WORLD_TRUTH_KEY,
+         keys.FUSION_SETS_KEY, keys.boat_mavlink_out_key("2"), "fleet/**"],
+    ),
+    "observer/south": (
+        [keys.WORLD_TRUTH_KEY],
+        [keys.observer_history_key("north"), keys.ALL_OBSERVATIONS, keys.FUSION_SETS_KEY],
+    ),
+    "glider/g1": ([keys.WORLD_TRUTH_KEY], [keys.observer_history_key("south")]),
+    "fusion/fusion": (
+        [keys.ALL_OBSERVATIONS, keys.ALL_OBSERVER_HISTORY, keys.observer_history_key("south"),
+         keys.ALL_GLIDER_FIXES, keys.ALL_GLIDER_HISTORY],
+        [keys.WORLD_TRUTH_KEY, keys.ALL_BOATS_OUT, "fleet/**"],
+    ),
+    "planner/planner": (
+        [keys.FUSION_SETS_KEY, keys.FUSION_QUERY_KEY, keys.ALL_BOATS_OUT],
+        [keys.ALL_OBSERVER_HISTORY, keys.ALL_OBSERVATIONS, keys.WORLD_TRUTH_KEY],
+    ),
+    "world/world": ([], [keys.ALL_OBSERVATIONS, keys.FUSION_SETS_KEY]),
+    "monitor/launcher": (["fleet/**", keys.ALL_OBSERVER_HISTORY], []),
+    "router/router": (["fleet/**"], []),
+    "someone/else": ([], [keys.FUSION_SETS_KEY, keys.ALL_OBSERVATIONS]),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(READS))
+def test_a_certificate_reads_only_what_its_role_subscribes_to(acl, name):
+    must, must_not = READS[name]
+    for message in ("declare_subscriber", "query"):
+        for key in must:
+            assert allowed(acl, name, message, key), (message, key)
+        for key in must_not:
+            assert not allowed(acl, name, message, key), (message, key)
 
 
 # --------------------------------------------------------------------------------------

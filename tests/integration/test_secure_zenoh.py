@@ -180,6 +180,42 @@ def test_a_client_with_a_valid_certificate_connects(connect):
 # What each may do
 
 
+def test_a_certificate_reads_only_what_its_role_needs(connect):
+    """A boat's certificate gets no observer's history and hears no observation; the
+    fusion's (and the monitor's) get both; the planner's hears the sets, not the sensors."""
+    south, fusion, boat, planner = connect(SOUTH), connect(FUSION), connect(BOAT), connect(PLANNER)
+    history = keys.observer_history_key("south")
+    queryable = south.declare_queryable(history, lambda q: q.reply(history, b"south batch"))
+    heard = {name: Heard() for name in ("fusion", "boat", "planner")}
+    subscribers = [
+        session.declare_subscriber(keys.ALL_OBSERVATIONS, heard[name])
+        for name, session in (("fusion", fusion), ("boat", boat), ("planner", planner))
+    ]
+
+    def ask(session) -> list[bytes]:
+        replies = session.get(f"{history}?after=0", timeout=2.0)
+        return [r.ok.payload.to_bytes() for r in replies if r.ok]
+
+    deadline = time.monotonic() + WAIT
+    while not (got := ask(fusion)):  # once the router knows the queryable
+        assert time.monotonic() < deadline, "the fusion never got south's history"
+    assert got == [b"south batch"]
+    assert ask(boat) == [] and ask(planner) == []
+    observation = keys.observations_key("south")
+    publisher = south.declare_publisher(observation)
+    deadline = time.monotonic() + WAIT
+    while observation not in heard["fusion"].keys:
+        publisher.put(b"batch")
+        assert time.monotonic() < deadline, "the fusion never heard south"
+        time.sleep(0.1)
+    publisher.put(b"batch")
+    heard["fusion"].wait_for(observation)
+    time.sleep(1.0)  # the others had as long as the fusion needed, and more
+    assert heard["boat"].keys == [] and heard["planner"].keys == []
+    for entity in (publisher, queryable, *subscribers):
+        entity.undeclare()
+
+
 def test_an_observer_cannot_publish_on_another_robots_key_sets_or_boats(connect, monitor):
     _, heard, presence = monitor
     south = connect(SOUTH)
