@@ -79,6 +79,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(always: {', '.join(DEFAULT_HOSTS)})",
     )
     parser.add_argument(
+        "--acl",
+        action="store_true",
+        help=f"write DIR/{ACL_FILE} for exactly the identities given (done anyway with "
+        "--scenario; without it, --names only adds certificates to a deployment)",
+    )
+    parser.add_argument(
         "--days", type=int, default=DEFAULT_DAYS, help=f"validity (default {DEFAULT_DAYS})"
     )
     parser.add_argument(
@@ -107,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         report = ensure_certificates(
             args.directory, identities, hosts=hosts, days=args.days, renew=args.renew
         )
-        if args.scenario is not None:
+        if args.scenario is not None or args.acl:
             acl = args.directory / ACL_FILE
             acl.write_text(access_control_json5(identities), encoding="utf-8")
             log.info("wrote %s (%d identities)", acl, len(unique_identities(identities)))

@@ -523,6 +523,16 @@ def test_deploy_secure_is_small_on_tls_localhost():
 # `swarm certs`
 
 
+def test_cli_writes_the_rules_of_named_identities_when_asked(tmp_path):
+    """The several-hosts form (deploy/multihost.md): every host's processes by name."""
+    names = ["router/router-a", "router/router-b", "fusion/fusion", "observer/sw"]
+    assert run_certs(tmp_path, "--names", *names, "--host", "10.0.0.1", "--acl") == 0
+    text = (tmp_path / certs_cli.ACL_FILE).read_text()
+    identities = [certs.parse_identity(n) for n in names]
+    assert json.loads(text.split("\n", 1)[1]) == access.access_control(identities)
+    assert "10.0.0.1" in sans(load_cert(certs.paths(tmp_path, identities[0]).cert))
+
+
 def run_certs(*argv):
     parser = argparse.ArgumentParser()
     certs_cli.add_arguments(parser)
@@ -543,6 +553,7 @@ def test_cli_makes_a_scenarios_certificates_and_rules(tmp_path):
     )
     before = (out / "ca.pem").read_bytes()
     assert run_certs(out, "--names", "boat/7") == 0  # the same CA issues more
+    assert (out / certs_cli.ACL_FILE).read_text() == text  # and the rules stay
     assert (out / "ca.pem").read_bytes() == before
     load_cert(certs.paths(out, I("boat", "7")).cert).verify_directly_issued_by(
         load_cert(out / "ca.pem")
