@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from support import DEFAULT_TIMEOUT, pick_free_udp_port, swarm_command
 
-from swarm.wire import keys
+from swarm.wire import keys, signing
 from swarm.wire.links import Codec
 from swarm.wire.mavlink import mavlink
 
@@ -142,6 +142,46 @@ def test_a_stranger_s_junk_byte_earns_it_nothing(udp_boat):
             except TimeoutError:
                 pass
         assert heard == [], f"the boat sent a stranger {len(heard)} datagrams"
+
+
+def test_a_signed_boat_gives_its_session_only_to_a_signed_sender(start_process, tmp_path):
+    """An unsigned but valid frame from a stranger makes it no peer of a signed boat; the
+    ground station holding the key keeps the replies."""
+    key_file = tmp_path / "boat.key"
+    key = signing.write_key_file(key_file)
+    port = pick_free_udp_port()
+    boat = start_process(
+        swarm_command(
+            "boat", "--id", "1", "--no-zenoh", "--signing-key", str(key_file),
+            "--mavlink", f"udpin:127.0.0.1:{port}",
+        ),
+        ready=r"boat 1 ready",
+        timeout=TIMEOUT,
+        name="boat 1",
+    )  # fmt: skip
+    gcs = UdpGroundStation(port)
+    signed = Codec(*GCS, signing_key=key)
+    try:
+        request = signed.encode(mavlink.MAVLink_mission_request_list_message(1, 1, 0))
+        assert gcs.wait_for("MISSION_COUNT", TIMEOUT, resend=request) is not None, boat.output
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+            stranger.bind(("127.0.0.1", 0))
+            stranger.settimeout(0.2)
+            for _ in range(3):
+                stranger.sendto(heartbeat(), gcs.boat)
+                stranger.sendto(request_list(), gcs.boat)
+            assert gcs.wait_for("HEARTBEAT", 3.0) is not None
+            deadline, heard = time.monotonic() + 1.5, []
+            while time.monotonic() < deadline:
+                try:
+                    heard.append(stranger.recvfrom(65535)[0])
+                except TimeoutError:
+                    pass
+            assert heard == [], f"the boat sent an unsigned stranger {len(heard)} datagrams"
+    finally:
+        gcs.close()
+    assert boat.stop() == 0
+    assert "unsigned" in boat.output
 
 
 def test_megabytes_on_the_zenoh_key_keep_the_heartbeat_and_the_replies(
