@@ -9,8 +9,8 @@ URL (``--mavlink`` repeats) and, when a zenoh router answers at start, on
 ``fleet/boat/<id>/mavlink/in|out``. Each tick the autopilot (robots.mavlink_vehicle) turns
 its mission into a motor command and the boat moves (robots.boat.step); each position
 report is followed by the boat's energy accounting. The pure parts are ``tick`` and the
-modules it calls; ``serve`` is the thin process. Links, timing, telemetry and bad input:
-docs/vehicle.md.
+modules it calls; ``serve`` is the thin process, its links are robots.boat_links. Links,
+timing, telemetry and bad input: docs/vehicle.md.
 """
 
 from __future__ import annotations
