@@ -36,7 +36,8 @@ Received = list[tuple[Message, Hashable | None]]
 
 MAX_DATAGRAMS = 32
 """Datagrams read per ``UdpPort.receive``: at most 32 x MAX_SAMPLE_BYTES of junk parsed per
-loop of the boat (a few ms); the kernel drops what a flood sends beyond its buffer."""
+loop of the boat (under 0.1 s at worst); the kernel drops what a flood sends beyond its
+buffer."""
 RECEIVE_BUFFER = 256 * 1024
 """SO_RCVBUF of a UDP port: what may wait in the kernel, so a flood's backlog drains in a
 few loops once it stops."""
