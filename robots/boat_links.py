@@ -213,7 +213,10 @@ class ZenohPort:
             self.oversized += 1
             self.rejects("oversized", f"{size} bytes > {MAX_SAMPLE_BYTES}")
             return
+        before = self._inbox.dropped
         self._inbox.put(sample.payload.to_bytes())
+        if self._inbox.dropped > before:  # the decoder is behind a flood: the oldest went
+            self.rejects("inbox full", f"{self._inbox.dropped} samples dropped so far")
 
     def _decode(self) -> None:
         while not self._stop.is_set():
@@ -225,9 +228,12 @@ class ZenohPort:
                 continue
             with self._lock:
                 self._decoded.extend(messages)
-                while len(self._decoded) > DECODED_LIMIT:
+                overflow = max(0, len(self._decoded) - DECODED_LIMIT)
+                for _ in range(overflow):
                     self._decoded.popleft()
-                    self._decoded_dropped += 1
+                self._decoded_dropped += overflow
+            if overflow:
+                self.rejects("loop behind", f"{overflow} decoded messages dropped")
             try:
                 os.write(self._wake_write, b"x")
             except OSError:

@@ -216,6 +216,8 @@ def test_megabytes_on_the_zenoh_key_keep_the_heartbeat_and_the_replies(
         flood_start = time.monotonic()
         for _ in range(3):
             publisher.put(b"\xfe" * 2**20)
+        for _ in range(1000):  # 4 MB more in samples under the cap: the inbox holds 1 MiB
+            publisher.put(b"\xfe" * 4096)
         # Heartbeats go on while the junk is there, and the ground station is answered.
         answered = None
         while time.monotonic() - flood_start < (3.0 if answered else ANSWER_WITHIN + 3):
@@ -230,7 +232,8 @@ def test_megabytes_on_the_zenoh_key_keep_the_heartbeat_and_the_replies(
             beats = [t for t, k in heard if k == "HEARTBEAT" and t > flood_start]
         after = rss_mib(boat.pid)
         print(
-            f"\n3 x 1 MB: answered after {None if answered is None else answered - flood_start} s, "
+            f"\n3 x 1 MB + 1000 x 4 KB: answered after "
+            f"{None if answered is None else answered - flood_start} s, "
             f"{len(beats)} heartbeats, RSS {before:.0f} -> {after:.0f} MiB"
         )
         assert answered is not None and answered - flood_start < ANSWER_WITHIN
