@@ -87,6 +87,7 @@ class Launcher:
         python: str = sys.executable,
         scenario_file: str | None = None,
         figure: Path | None = None,
+        recorder: ProcessPlan | None = None,
     ):
         self.scenario = scenario
         self.figure = figure
@@ -96,6 +97,9 @@ class Launcher:
         self._tmp = Path(tempfile.mkdtemp(prefix="swarm-up-"))
         self.stats_file = self._tmp / "fusion_stats.json"
         self.plans = scenario_mod.plan(scenario, python=python, stats_file=self.stats_file)
+        # A recorder hears the whole run: started before the services, stopped after them.
+        self.recorder = recorder
+        self.plans += () if recorder is None else (recorder,)
         width = max(len(p.name) for p in self.plans)
         self.sink = LineSink(out if out is not None else sys.stdout, width)
         self.outcomes = [Outcome(p) for p in self.plans]
@@ -178,13 +182,17 @@ class Launcher:
     def _start_all(self) -> None:
         stages = (scenario_mod.STAGE_ROUTER, scenario_mod.STAGE_SERVICES, scenario_mod.STAGE_WORLD)
         for stage in stages:
-            batch = [o for o in self.outcomes if o.plan.stage == stage]
+            batch = [
+                o for o in self.outcomes if o.plan.stage == stage and o.plan is not self.recorder
+            ]
             if batch:
                 log.info("starting %s", ", ".join(o.plan.name for o in batch))
             children = [self._start(o) for o in batch]
             self._wait_ready(children)
             if stage == scenario_mod.STAGE_ROUTER:
                 self._open_monitor()
+                recorder = [o for o in self.outcomes if o.plan is self.recorder]
+                self._wait_ready([self._start(o) for o in recorder])
             elif stage == scenario_mod.STAGE_SERVICES:
                 self._wait_presence(children)
 
@@ -297,7 +305,9 @@ class Launcher:
         world = next((c for c in self.children if c.plan.done is not None), None)
         has_fusion = any(c.plan.role == "fusion" for c in self.children)
         expected_t = self.scenario.last_observed_t()
-        others = [c for c in self.children if c.plan.role != "router"]
+        others = [
+            c for c in self.children if c.plan.role != "router" and c.plan is not self.recorder
+        ]
         oneshots = [c for c in others if c.plan.oneshot]
         while True:
             if stopper.is_set():
@@ -345,10 +355,12 @@ class Launcher:
     # ------------------------------------------------------------------ stop
 
     def _stop_all(self) -> None:
-        """The clients first, in the reverse of their start order, then the monitor, then the
-        router."""
+        """The clients first, in the reverse of their start order, then the recorder (it
+        records their leaving), then the monitor, then the router."""
         grace = self.scenario.stop_grace
-        stop_group([c for c in reversed(self.children) if c.plan.role != "router"], grace)
+        clients = [c for c in reversed(self.children) if c.plan.role != "router"]
+        stop_group([c for c in clients if c.plan is not self.recorder], grace)
+        stop_group([c for c in clients if c.plan is self.recorder], grace)
         self._close_monitor()
         stop_group([c for c in self.children if c.plan.role == "router"], grace)
 

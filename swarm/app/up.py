@@ -55,6 +55,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "FILE) instead of the directory its [security] table names",
     )
     parser.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.mcap",
+        help="record every key of the run into this MCAP file (swarm record; swarm play)",
+    )
+    parser.add_argument(
         "--dry-run", action="store_true", help="print each process's command line and exit"
     )
 
@@ -103,8 +109,20 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
             return 2
         if report.created:
             log.info("made %d certificate(s) in %s", len(report.created), report.directory)
+    recorder = None
+    if getattr(args, "record", None) is not None:
+        from swarm.app.record import recorder_plan
+
+        if args.record.suffix != ".mcap":
+            log.error("--record %s: an MCAP file is named FILE.mcap", args.record)
+            return 2
+        recorder = recorder_plan(scenario, args.record.resolve(), sys.executable)
     launcher = Launcher(
-        scenario, duration=args.duration, scenario_file=str(args.scenario), figure=args.figure
+        scenario,
+        duration=args.duration,
+        scenario_file=str(args.scenario),
+        figure=args.figure,
+        recorder=recorder,
     )
     result = launcher.run(stop=stop)
     log.info("summary:\n%s", jsonio.dumps(result.summary))
