@@ -71,6 +71,7 @@ class RecordingWriter:
         # by size or age, with flush() and an fsync.
         self._mcap = Writer(self._file, chunk_size=2**62, compression=CompressionType.ZSTD)
         self._mcap.start(profile="", library="flowswarm")
+        self._sync()  # the header on disk at once: a crash before the first chunk leaves MCAP
         self._channels: dict[tuple[str, bool], int] = {}
         self._schemas: dict[str, int] = {}
         self._pending = 0  # payload bytes in the open chunk
@@ -107,7 +108,7 @@ class RecordingWriter:
         if self._opened is None:
             return
         self._mcap.flush()
-        os.fsync(self._file.fileno())
+        self._sync()
         self.chunks += 1
         self._pending, self._opened = 0, None
 
@@ -116,10 +117,13 @@ class RecordingWriter:
             return
         self.end_chunk()
         self._mcap.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        self._sync()
         self._file.close()
         self.closed = True
+
+    def _sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
 
     def _channel(self, sample: Sample) -> int:
         handle = (sample.key, sample.presence)
