@@ -69,6 +69,7 @@ ZENOH_FREE = (
     "swarm.wire.mavlink",
     "swarm.wire.signing",
     "swarm.wire.roles",
+    "swarm.wire.recording",
     "swarm.wire.tracks.model",
     "swarm.wire.tracks.timing",
     "swarm.wire.tracks.formats",

@@ -92,8 +92,17 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
     except OSError as exc:
         log.error("cannot read scenario %s: %s", args.scenario, exc)
         return 2
+    recorder = None
+    if getattr(args, "record", None) is not None:
+        from swarm.app.record import recorder_plan
+
+        if args.record.suffix != ".mcap":
+            log.error("--record %s: an MCAP file is named FILE.mcap", args.record)
+            return 2
+        recorder = recorder_plan(scenario, args.record.resolve(), sys.executable)
     if args.dry_run:
-        for p in scenario_mod.plan(scenario, stats_file="FUSION_STATS.json"):
+        plans = scenario_mod.plan(scenario, stats_file="FUSION_STATS.json")
+        for p in (*plans, *([recorder] if recorder else [])):
             sys.stdout.write(f"{p.name}: {_shell_join(p.argv)}\n")
         sys.stdout.flush()
         return 0
@@ -109,14 +118,6 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
             return 2
         if report.created:
             log.info("made %d certificate(s) in %s", len(report.created), report.directory)
-    recorder = None
-    if getattr(args, "record", None) is not None:
-        from swarm.app.record import recorder_plan
-
-        if args.record.suffix != ".mcap":
-            log.error("--record %s: an MCAP file is named FILE.mcap", args.record)
-            return 2
-        recorder = recorder_plan(scenario, args.record.resolve(), sys.executable)
     launcher = Launcher(
         scenario,
         duration=args.duration,

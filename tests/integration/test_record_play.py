@@ -12,6 +12,7 @@ a running scenario; bad input is refused in one line with exit code 2.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -29,6 +30,9 @@ pytestmark = pytest.mark.integration
 
 SMALL = REPO_ROOT / "deploy" / "small.toml"
 RUN_TIMEOUT = 120.0
+# Replay speed of the equality test; REPLAY_SPEED=10 pytest ... measures another
+# (docs/recording.md: equal at 1x and 10x; at 100x the fusion's window decides).
+SPEED = os.environ.get("REPLAY_SPEED", "1")
 
 
 @pytest.fixture(scope="module")
@@ -97,13 +101,18 @@ def test_play_into_a_fresh_fusion_gives_the_live_final_sets(recorded, router):
     fusion = RunningProcess(list(fusion_plan.argv), name="fresh fusion")
     try:
         fusion.wait_for_line(r"fusion ready", 60.0)
-        argv = swarm_command("play", str(path), "--keys", "fleet/observer/**", "fleet/glider/**")
+        argv = swarm_command(
+            "play", str(path), "--speed", SPEED, "--keys", "fleet/observer/**", "fleet/glider/**"
+        )
         player = RunningProcess([*argv, "-e", router.endpoint], name="swarm play")
         assert player.wait(60.0) == 0, player.output
         assert "play done" in player.output
         deadline = time.monotonic() + 60.0
         while (replayed := _query_sets(router.endpoint)) is None or replayed["t"] < live.t:
-            assert time.monotonic() < deadline, f"replayed fusion stuck at {replayed}"
+            assert time.monotonic() < deadline, (
+                f"replayed fusion stuck at t={replayed and replayed['t']} (live: {live.t}); "
+                f"fusion:\n{fusion.output[-4000:]}\nplayer:\n{player.output[-2000:]}"
+            )
             time.sleep(0.2)
     finally:
         assert fusion.stop(timeout=30.0) == 0, fusion.output
@@ -111,7 +120,8 @@ def test_play_into_a_fresh_fusion_gives_the_live_final_sets(recorded, router):
     assert replayed["ids"] == live.ids.tolist()
     assert adjusted_rand_score(live.labels, replayed["labels"]) == 1.0
     np.testing.assert_allclose(replayed["eigenvalues"], live.eigenvalues, rtol=1e-12)
-    print(f"\nreplay: final t={live.t:g} step={live.step}: ARI 1.0, eigenvalues {live.eigenvalues}")
+    print(f"\nreplay at {SPEED}x: final t={live.t:g} step={live.step}: ARI 1.0, "
+          f"eigenvalues {live.eigenvalues}")  # fmt: skip
 
 
 def test_a_killed_recorder_loses_at_most_its_open_chunk(router, tmp_path, open_client):
