@@ -22,11 +22,14 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 
 from swarm.wire import recording
+
+if TYPE_CHECKING:
+    from swarm.app.scenario import ProcessPlan, Scenario
 
 log = logging.getLogger(__name__)
 
@@ -219,59 +222,53 @@ def serve(
     """Record until SIGINT/SIGTERM (or ``stop``); closes ``writer``; returns 0."""
     import zenoh
 
-    from swarm.wire.session import StatusLogger, StopSignal, open_session, run_until_signal
+    from swarm.wire.session import (
+        StatusLogger,
+        StopSignal,
+        open_session,
+        run_until_signal,
+        undeclare,
+    )
 
-    inbox: queue.Queue[Sample | None] = queue.Queue()
-    queued = _Budget(MAX_QUEUED_BYTES)
-
-    def enqueue(sample: Sample) -> None:
-        if queued.take(len(sample.payload)):
-            inbox.put(sample)
-        else:
-            status.dropped += 1
+    inbox = _Inbox(MAX_QUEUED_BYTES)
 
     def on_sample(sample: zenoh.Sample) -> None:
         now = time.time_ns()
         if sample.kind != zenoh.SampleKind.PUT:
             return  # the fleet never deletes a key; nothing to replay
         stamp = _timestamp_ns(sample.timestamp, now)
-        enqueue(Sample(str(sample.key_expr), sample.payload.to_bytes(), now, stamp,
-                       zenoh_encoding=str(sample.encoding)))  # fmt: skip
+        inbox.put(Sample(str(sample.key_expr), sample.payload.to_bytes(), now, stamp,
+                         zenoh_encoding=str(sample.encoding)))  # fmt: skip
 
     def on_token(sample: zenoh.Sample) -> None:
         now = time.time_ns()
         alive = sample.kind == zenoh.SampleKind.PUT
-        enqueue(Sample(str(sample.key_expr), recording.presence_payload(alive), now, now, True))
+        inbox.put(Sample(str(sample.key_expr), recording.presence_payload(alive), now, now, True))
 
-    status = _Status(writer)
     thread = threading.Thread(
-        target=_write_loop, args=(writer, inbox, queued), name="recorder writer", daemon=True
+        target=_write_loop, args=(writer, inbox), name="recorder writer", daemon=True
     )
+    status = _Status(writer, inbox)
     with StopSignal(event=stop) as stopper, open_session(config) as session:
         thread.start()
         declared = []
         try:
             for key in key_exprs:
                 declared.append(session.declare_subscriber(key, on_sample))
-                declared.append(
-                    session.liveliness().declare_subscriber(key, on_token, history=True)
-                )
+                liveliness = session.liveliness()
+                declared.append(liveliness.declare_subscriber(key, on_token, history=True))
             log.info("recorder ready: %s into %s", " ".join(key_exprs), writer.path)
             run_until_signal(StatusLogger(status, log), 5.0, stop=stopper)
         finally:
-            from swarm.wire.session import undeclare
-
             undeclare(*declared)
-            inbox.put(None)
+            inbox.close()
             thread.join()
     writer.close()
     log.info("recorder stopped: %s", status.status_line())
     return 0
 
 
-def _write_loop(
-    writer: RecordingWriter, inbox: queue.Queue[Sample | None], queued: _Budget
-) -> None:
+def _write_loop(writer: RecordingWriter, inbox: _Inbox) -> None:
     while True:
         try:
             sample = inbox.get(timeout=writer.chunk_seconds / 4)
@@ -280,7 +277,6 @@ def _write_loop(
             continue
         if sample is None:
             return
-        queued.give(len(sample.payload))
         try:
             writer.add(sample)
         except Exception:  # one bad write must not end the recording
@@ -295,38 +291,49 @@ def _timestamp_ns(timestamp: Any, default: int) -> int:
     return round(when.timestamp() * 1e6) * 1000  # a datetime holds microseconds
 
 
-class _Budget:
-    """Bytes queued for the writer, bounded: memory stays bounded if the disk stalls."""
+class _Inbox:
+    """Samples waiting for the writer, at most ``limit`` payload bytes: if the disk stalls,
+    memory stays bounded and the samples beyond are dropped (and counted)."""
 
     def __init__(self, limit: int):
-        self.limit, self.used, self._lock = limit, 0, threading.Lock()
+        self.limit, self.used, self.dropped = limit, 0, 0
+        self._queue: queue.Queue[Sample | None] = queue.Queue()
+        self._lock = threading.Lock()
 
-    def take(self, size: int) -> bool:
+    def put(self, sample: Sample) -> None:
         with self._lock:
-            if self.used + size > self.limit:
-                return False
-            self.used += size
-            return True
+            if self.used + len(sample.payload) > self.limit:
+                self.dropped += 1
+                return
+            self.used += len(sample.payload)
+        self._queue.put(sample)
 
-    def give(self, size: int) -> None:
-        with self._lock:
-            self.used -= size
+    def get(self, timeout: float) -> Sample | None:
+        """The next sample, None once closed; queue.Empty after ``timeout`` s."""
+        sample = self._queue.get(timeout=timeout)
+        if sample is not None:
+            with self._lock:
+                self.used -= len(sample.payload)
+        return sample
+
+    def close(self) -> None:
+        self._queue.put(None)
 
 
 class _Status:
-    def __init__(self, writer: RecordingWriter):
-        self.writer, self.dropped = writer, 0
+    def __init__(self, writer: RecordingWriter, inbox: _Inbox):
+        self.writer, self.inbox = writer, inbox
 
     def status_line(self) -> str:
-        w = self.writer
+        w, dropped = self.writer, self.inbox.dropped
         line = (
             f"{sum(w.counts.values())} messages on {len(w.counts)} keys, "
             f"{w.bytes / 1e6:.2f} MB, {w.chunks} chunks"
         )
-        return line + (f", {self.dropped} dropped (writer behind)" if self.dropped else "")
+        return line + (f", {dropped} dropped (writer behind)" if dropped else "")
 
 
-def recorder_plan(scenario: Any, out: Path, python: str) -> Any:
+def recorder_plan(scenario: Scenario, out: Path, python: str) -> ProcessPlan:
     """``swarm up --record``: a ``swarm record`` client of the scenario's router with the
     monitor's flags (in a secure scenario, its read-everything certificate)."""
     from swarm.app.scenario import ProcessPlan

@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from support.wire_examples import sets_example
 
 from swarm.app import echo, play
-from swarm.app.record import RecordingWriter, Sample
+from swarm.app.record import RecordingWriter, Sample, _Inbox
 from swarm.wire import recording, schemas
 
 NS = 1_000_000_000
@@ -225,3 +225,16 @@ def test_echo_refuses_a_key_outside_the_table():
         echo.check_key("fleet/fusion/set")
     with pytest.raises(ValueError, match="not a key expression"):
         echo.check_key("fleet//sets")
+
+
+def test_the_writer_queue_is_bounded_in_bytes_and_counts_what_it_drops():
+    inbox = _Inbox(limit=10)
+    for payload in (b"12345", b"123456", b"12345"):
+        inbox.put(Sample("fleet/x", payload, 0, 0))
+    assert inbox.dropped == 1 and inbox.used == 10
+    assert inbox.get(0.1).payload == b"12345"
+    inbox.put(Sample("fleet/x", b"1234", 0, 0))  # room again
+    assert inbox.dropped == 1 and inbox.used == 9
+    inbox.close()
+    assert inbox.get(0.1).payload == b"12345" and inbox.get(0.1).payload == b"1234"
+    assert inbox.get(0.1) is None

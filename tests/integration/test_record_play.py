@@ -114,8 +114,15 @@ def test_play_into_a_fresh_fusion_gives_the_live_final_sets(recorded, router):
                 f"fusion:\n{fusion.output[-4000:]}\nplayer:\n{player.output[-2000:]}"
             )
             time.sleep(0.2)
+        labelled = RunningProcess(swarm_command(
+            "get", "fleet/fusion/query", "--point", "0.5", "0.5", "--point", "1.5", "0.5",
+            "-e", router.endpoint,
+        ))  # fmt: skip
+        assert labelled.wait(30.0) == 0, labelled.output
     finally:
         assert fusion.stop(timeout=30.0) == 0, fusion.output
+    line = next(x for x in labelled.output.splitlines() if x.startswith("fleet/fusion/query: "))
+    assert "sets_reply sets={coherent_sets t=4 " in line and " labels=[" in line, line
     assert replayed["t"] == live.t and replayed["step"] == live.step
     assert replayed["ids"] == live.ids.tolist()
     assert adjusted_rand_score(live.labels, replayed["labels"]) == 1.0
@@ -168,9 +175,15 @@ def test_echo_prints_decoded_sets_of_a_running_scenario(tmp_path):
     as_json = RunningProcess(
         swarm_command("echo", "fleet/fusion/sets", "--json", "--count", "1", "-e", endpoint)
     )
+    tokens = RunningProcess(
+        swarm_command("echo", "fleet/presence/**", "--count", "3", "-e", endpoint)
+    )
     assert text.wait(RUN_TIMEOUT) == 0, text.output
     assert as_json.wait(RUN_TIMEOUT) == 0, as_json.output
+    assert tokens.wait(RUN_TIMEOUT) == 0, tokens.output
     assert up.wait(RUN_TIMEOUT) == 0, up.output[-3000:]
+    alive = [x for x in tokens.output.splitlines() if x.endswith(": alive")]
+    assert len(alive) == 3 and all(x.startswith("fleet/presence/") for x in alive), tokens.output
     lines = [x for x in text.output.splitlines() if x.startswith("fleet/fusion/sets: ")]
     assert len(lines) == 2, text.output
     assert all("coherent_sets t=" in x and " labels=[" in x and "n_sets=3" in x for x in lines)
