@@ -69,9 +69,10 @@ class RecordingWriter:
             )
         self.path = path
         self.chunk_bytes, self.chunk_seconds, self._clock = chunk_bytes, chunk_seconds, clock
-        self._file: IO[bytes] = open(path, "wb")
-        # The writer never closes a chunk by itself (chunk_size is out of reach); we do,
-        # by size or age, with flush() and an fsync.
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[bytes] = open(path, "wb")  # closed by close()
+        # The mcap writer would end chunks by size only; we end them by size and by age,
+        # with flush() and an fsync, so its own limit is set out of reach.
         self._mcap = Writer(self._file, chunk_size=2**62, compression=CompressionType.ZSTD)
         self._mcap.start(profile="", library="flowswarm")
         self._sync()  # the header on disk at once: a crash before the first chunk leaves MCAP
