@@ -85,6 +85,23 @@ def test_up_record_has_a_channel_for_every_key_and_every_sets_message(recorded):
           f"{len(channels)} channels, {len(sets)} sets, {stats.chunk_count} chunks")  # fmt: skip
 
 
+def test_up_record_in_a_secure_scenario_reads_with_the_monitors_certificate(tmp_path):
+    """Mutual TLS and access control: the recorder is let in as the monitor, which may read
+    everything, and records every key as over tcp."""
+    out = tmp_path / "secure.mcap"
+    endpoint = f"tls/localhost:{pick_free_port()}"
+    argv = swarm_command("up", str(REPO_ROOT / "deploy" / "secure.toml"), "--router", endpoint,
+                         "--certs", str(tmp_path / "certs"), "--record", str(out))  # fmt: skip
+    up = RunningProcess(argv, name="swarm up secure --record")
+    assert up.wait(RUN_TIMEOUT) == 0, up.output[-4000:]
+    with open(out, "rb") as f:
+        info = make_reader(f).get_summary()
+    assert info is not None
+    topics = {c.topic for c in info.channels.values()}
+    assert {"fleet/fusion/sets", "fleet/world/truth", "fleet/presence/fusion/fusion"} <= topics
+    assert any(t.endswith("/observations") for t in topics)
+
+
 def _query_sets(endpoint: str) -> schemas.CoherentSets | None:
     got = RunningProcess(swarm_command("get", "fleet/fusion/query", "--json", "-e", endpoint))
     assert got.wait(30.0) == 0, got.output
