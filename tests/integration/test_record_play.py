@@ -78,6 +78,13 @@ def test_up_record_has_a_channel_for_every_key_and_every_sets_message(recorded):
     steps = scenario.world.steps + 1  # the world publishes step 0 too
     counts = info.statistics.channel_message_counts
     assert counts[channels["fleet/world/truth"].id] == steps
+    # Stopped after the services: it saw each one go (its token history gives the joins).
+    events: dict[str, list[bool]] = {t: [] for t in presence}
+    for item in play.read_recording(path, play.ReadReport()):
+        if item.presence:
+            events[item.key].append(recording.presence_alive(item.payload))
+    assert events.pop("fleet/presence/router/router") == [True]  # stopped after the recorder
+    assert all(e == [True, False] for e in events.values()), events
     recorder = next(p for p in summary["processes"] if p["name"] == "recorder")
     assert recorder["ok"] and recorder["exit_code"] == 0
     stats = info.statistics
