@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ def summarise(
     figure: Path | None,
 ) -> dict[str, Any]:
     """The run's summary; ``recorder`` is the monitor's (None: the run had no monitor)."""
+    started = time.time() - 1.0  # file times are coarse on some file systems
     summary: dict[str, Any] = {
         "scenario": scenario.name,
         "file": scenario_file,
@@ -44,22 +46,35 @@ def summarise(
         "ended_by": ended_by,
         "processes": list(processes),
         "fusion": None,
+        "written": {},  # what -> path of every file this run wrote, for the human summary
     }
     missions = recorder.missions() if recorder is not None else {}
     if scenario.replay is not None and recorder is not None:
         record_replayed_truth(recorder, scenario.replay)
     if scenario.runs_fusion:
+        fusion_figure = sets_figure(figure, missions)
         summary["fusion"] = evaluate_fusion(
             scenario,
             recorder if recorder is not None else Recorder(),
             read_stats(stats_file),
-            sets_figure(figure, missions),
+            fusion_figure,
         )
+        if fusion_figure is not None and _written_since(fusion_figure, started):
+            summary["written"]["figure, sets beside the truth"] = str(fusion_figure)
     if missions:
         summary["boats"] = {boat: m.summary() for boat, m in missions.items()}
         if figure is not None and recorder is not None:
-            draw_missions_figure(figure, scenario, recorder, missions)
+            if draw_missions_figure(figure, scenario, recorder, missions):
+                summary["written"]["figure, boats over the sets"] = str(figure)
     return summary
+
+
+def _written_since(path: Path, since: float) -> bool:
+    """Whether ``path`` was (re)written at or after ``since`` (an old file does not count)."""
+    try:
+        return path.stat().st_mtime >= since
+    except OSError:
+        return False
 
 
 def record_replayed_truth(recorder: Recorder, replay: ReplaySpec) -> None:
@@ -122,19 +137,19 @@ def draw_missions_figure(
     scenario: Scenario,
     recorder: Recorder,
     missions: Mapping[str, schemas.MissionStatus],
-) -> None:
+) -> bool:
     """Fig. 9-like: the fused sets at the reference time under the boats' tracks, on the
-    domain of the scenario's world flow."""
+    domain of the scenario's world flow. Returns whether the figure was written."""
     from planner.figures import BoatPath, draw_missions
     from robots.flows import make_flow
 
     if scenario.world is None:
         log.warning("the scenario has no world (no flow domain): no figure of the missions")
-        return
+        return False
     reference = reference_sets(recorder)
     if reference is None:
         log.warning("no sets or truth recorded: no figure of the missions")
-        return
+        return False
     boats = [
         BoatPath(
             m.planner,
@@ -157,6 +172,8 @@ def draw_missions_figure(
             goal=first.goal,
             title="Tank: fused coherent sets (noisy model) and the boats in the true flow",
         )
-        log.info("wrote %s", figure)
+        log.debug("wrote %s", figure)
+        return True
     except Exception:  # a failed figure must not lose the summary
         log.exception("drawing the missions figure failed")
+        return False

@@ -2,9 +2,10 @@
 
 The command line of swarm.app.launcher: it loads the scenario (``--router``, ``--certs``
 move it), prints the command lines (``--dry-run``) or makes a secure scenario's missing
-certificates, runs it, logs the summary and writes it (``--summary``). Exit code 0 when
-every process ran until it was stopped and then exited 0, 1 when any failed, 2 for an
-invalid scenario or arguments. docs/launcher.md describes a run step by step.
+certificates, runs it, prints a short summary (swarm.app.summary_text) and writes the
+full one as JSON (``--out``). Exit code 0 when every process ran until it was stopped and
+then exited 0, 1 when any failed, 2 for an invalid scenario or arguments. docs/launcher.md
+describes a run step by step.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from swarm.app import scenario as scenario_mod
 from swarm.app.launcher import Launcher
 from swarm.app.scenario import Scenario, ScenarioError
+from swarm.app.summary_text import summary_lines
 from swarm.wire import jsonio
 
 log = logging.getLogger(__name__)
@@ -34,7 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run at most this long once every process is ready (default: the scenario's)",
     )
     parser.add_argument(
-        "--summary", type=Path, metavar="FILE.json", help="write the run's summary here"
+        "--out",
+        type=Path,
+        metavar="FILE.json",
+        help="write the run's full summary (JSON) here (default: not written; a short one "
+        "is always printed)",
     )
     parser.add_argument(
         "--figure",
@@ -107,18 +113,16 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         scenario, duration=args.duration, scenario_file=str(args.scenario), figure=args.figure
     )
     result = launcher.run(stop=stop)
-    log.info("summary:\n%s", jsonio.dumps(result.summary))
-    if args.summary is not None:
+    if args.out is not None:
+        result.summary["written"] = {"summary (JSON)": str(args.out), **result.summary["written"]}
         try:
-            jsonio.write_json(args.summary, result.summary)
+            jsonio.write_json(args.out, result.summary)
         except OSError as exc:
-            log.error("cannot write the summary to %s: %s", args.summary, exc)
+            log.error("cannot write the summary to %s: %s", args.out, exc)
             return 1
-    failed = [o.plan.name for o in result.outcomes if o.failure]
-    if result.exit_code:
-        log.error("scenario %s failed (%s)", scenario.name, ", ".join(failed) or "startup")
-    else:
-        log.info("scenario %s: every process exited cleanly", scenario.name)
+    # The person at the terminal gets a few lines; the full JSON goes only to the file.
+    sys.stdout.write("\n".join(summary_lines(result.summary)) + "\n")
+    sys.stdout.flush()
     return result.exit_code
 
 

@@ -124,7 +124,7 @@ def test_ctrl_c_stops_every_process_cleanly(tmp_path, free_port):
     )
     summary_file = tmp_path / "summary.json"
     launcher = RunningProcess(
-        swarm_command("up", str(path), "--summary", str(summary_file)), name="swarm up"
+        swarm_command("up", str(path), "--out", str(summary_file)), name="swarm up"
     )
     # The oneshot lists the router, then exits 0 (before the Ctrl-C, which it would not
     # survive cleanly: `swarm ps` has no SIGINT handler).
@@ -423,7 +423,7 @@ def test_small_scenario_end_to_end(tmp_path, free_port):
             tcp_endpoint(free_port),
             "--duration",
             "40",
-            "--summary",
+            "--out",
             str(summary_file),
         ),
         name="swarm up small",

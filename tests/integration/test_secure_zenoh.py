@@ -325,7 +325,7 @@ def test_secure_scenario_runs_normally(tmp_path):
     summary_file = tmp_path / "secure.json"
     endpoint = f"tls/localhost:{pick_free_port()}"
     launcher = RunningProcess(
-        swarm_command("up", str(scenario), "--router", endpoint, "--summary", str(summary_file)),
+        swarm_command("up", str(scenario), "--router", endpoint, "--out", str(summary_file)),
         name="swarm up secure",
     )
     code = launcher.wait(timeout=120.0)

@@ -156,12 +156,12 @@ class RunningProcess:
 
 
 def run_scenario(scenario: Path, timeout: float, *args: str) -> dict:
-    """``swarm up SCENARIO --summary`` run to its end; its summary (the run must exit 0)."""
+    """``swarm up SCENARIO --out FILE`` run to its end; its summary (the run must exit 0)."""
     import json
 
     summary_file = scenario.with_suffix(".summary.json")
     up = RunningProcess(
-        swarm_command("up", str(scenario), "--summary", str(summary_file), *args), name="swarm up"
+        swarm_command("up", str(scenario), "--out", str(summary_file), *args), name="swarm up"
     )
     code = up.wait(timeout)
     assert code == 0, up.output[-4000:]
