@@ -14,6 +14,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Protocol
 
+from swarm.wire import errors
 from swarm.wire.links import Codec, connect
 from swarm.wire.mavlink import Message, mavlink
 from swarm.wire.session import undeclare
@@ -29,7 +30,7 @@ GCS_SYSTEM = 255
 GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 
 
-class LinkError(RuntimeError):
+class LinkError(errors.ActionableError, RuntimeError):
     """A link that cannot be opened."""
 
 
@@ -74,7 +75,9 @@ class MavutilLink:
         self.verifier = _verifier(signing_key)
         try:
             self.connection = connect(url, system, component, signing_key=signing_key)
-        except Exception as exc:  # OSError, ValueError, serial errors: all mean "cannot open"
+        except ValueError as exc:  # a URL of no accepted form: the text lists the forms
+            raise LinkError(str(exc)) from None
+        except Exception as exc:  # OSError, serial errors: all mean "cannot open"
             raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
 
     @property

@@ -11,17 +11,22 @@ import argparse
 import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from swarm.wire import errors
+
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
 
 
-class ConfigError(ValueError):
-    """A zenoh setting that zenoh refused; the message names the key."""
+class ConfigError(errors.ActionableError, ValueError):
+    """A zenoh setting that zenoh refused; the message names the key (a usage error)."""
+
+    exit_code = 2
 
 
 @dataclass(frozen=True)
@@ -67,7 +72,8 @@ def parse_cfg_item(text: str) -> tuple[str, str]:
     """``KEY:VALUE`` -> (key, JSON5 value text); argparse ``type`` for ``--cfg``.
 
     The key is split at the first ':' (zenoh keys have none; values may, as in
-    ``connect/endpoints:["tcp/127.0.0.1:7447"]``).
+    ``connect/endpoints:["tcp/127.0.0.1:7447"]``). zenoh checks the key and the value here,
+    so a bad one is a usage error with the fix, before anything starts.
     """
     key, sep, value = text.partition(":")
     if not sep or not key or not value:
@@ -75,7 +81,14 @@ def parse_cfg_item(text: str) -> tuple[str, str]:
             f"expected KEY:VALUE with a JSON5 value (e.g. 'transport/link/tx/lease:2000'), "
             f"got {text!r}"
         )
-    return key.strip("/"), value
+    key = key.strip("/")
+    try:
+        zenoh.Config().insert_json5(key, value)
+    except Exception as exc:  # zenoh.ZError: unknown key, or a value that is not JSON5
+        raise argparse.ArgumentTypeError(
+            errors.zenoh_setting_message(key, value, str(exc), flag="")
+        ) from None
+    return key, value
 
 
 def make_config(
@@ -102,7 +115,8 @@ def make_config(
         try:
             conf = zenoh.Config.from_file(str(file))
         except Exception as exc:  # zenoh.ZError, or OSError text inside it
-            raise ConfigError(f"cannot read zenoh config file {str(file)!r}: {exc}") from None
+            reason = errors.strip_rust(str(exc))
+            raise ConfigError(f"cannot read zenoh config file {str(file)!r}: {reason}") from None
     else:
         conf = zenoh.Config()
     settings: list[tuple[str, str]] = []
@@ -129,12 +143,14 @@ def make_config(
             settings.append((key, json.dumps(value)))
     for key, value in (extra or {}).items():
         settings.append((key, json.dumps(value)))
+    given = len(settings)  # the settings before this index come from flags, not --cfg
     settings.extend(cfg)
-    for key, value in settings:
+    for i, (key, value) in enumerate(settings):
         try:
             conf.insert_json5(key, value)
         except Exception as exc:  # zenoh.ZError: unknown key, bad value
-            raise ConfigError(f"zenoh refused {key}={value}: {_first_line(exc)}") from None
+            flag = "--cfg" if i >= given else "zenoh setting"
+            raise ConfigError(errors.zenoh_setting_message(key, value, str(exc), flag)) from None
     return conf
 
 
@@ -259,21 +275,19 @@ def tls_files(args: argparse.Namespace) -> TlsFiles | None:
     return None if files == TlsFiles() else files
 
 
+def config_value(conf: zenoh.Config, key: str) -> Any:
+    """The JSON value of one key of ``conf``; None when it cannot be read."""
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # an unreadable key is left out of a message, not fatal
+        return None
+
+
 def describe_config(conf: zenoh.Config) -> str:
     """``mode=client connect=[...] listen=[...]``, for log lines."""
-
-    def get(key: str) -> Any:
-        try:
-            return json.loads(conf.get_json(key))
-        except Exception:  # an unreadable key is left out of a log line, not fatal
-            return None
-
+    get = partial(config_value, conf)
     mode = get("mode") or "peer"
     listen = get("listen/endpoints")
     if isinstance(listen, dict):  # zenoh's per-mode default
         listen = listen.get(mode, [])
     return f"mode={mode} connect={get('connect/endpoints') or []} listen={listen or []}"
-
-
-def _first_line(exc: BaseException) -> str:
-    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__

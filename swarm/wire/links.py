@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from swarm.wire import errors
 from swarm.wire.mavlink import Message, mavlink, mavutil
 from swarm.wire.signing import SigningKey, sign_outgoing
 
@@ -161,8 +162,12 @@ def connect(
     device, ...) speaking MAVLink 2 as ``system``/``component``.
 
     With a ``signing_key`` it signs all it sends; what it receives is passed up whatever
-    its signature (check it with a ``swarm.wire.signing.Verifier``).
+    its signature (check it with a ``swarm.wire.signing.Verifier``). A URL of no accepted
+    form raises ValueError listing the forms (pymavlink's own is ``invalid literal for int()``).
     """
+    problem = errors.mavlink_url_problem(url)
+    if problem is not None:
+        raise ValueError(errors.mavlink_url_message(url, problem))
     connection = mavutil.mavlink_connection(
         url, source_system=system, source_component=component, autoreconnect=True, **kwargs
     )

@@ -18,15 +18,17 @@ from typing import Any
 
 import zenoh
 
-from swarm.wire.config import describe_config
+from swarm.wire import errors
+from swarm.wire.config import config_value, describe_config
 
 log = logging.getLogger(__name__)
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-class SessionError(RuntimeError):
-    """A zenoh session that could not be opened (no router, refused, bad listener)."""
+class SessionError(errors.ActionableError, RuntimeError):
+    """A zenoh session that could not be opened (no router, refused, bad listener); its
+    message is one line with the fix (swarm.wire.errors)."""
 
 
 @contextmanager
@@ -40,7 +42,11 @@ def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
     try:
         session = zenoh.open(config)
     except Exception as exc:  # zenoh.ZError, with the reason in its text
-        raise SessionError(f"cannot open zenoh session ({described}): {exc}") from None
+        reason = str(exc)
+        free = errors.free_tcp_port() if "Address already in use" in reason else None
+        connect = config_value(config, "connect/endpoints")
+        endpoints = [str(e) for e in connect] if isinstance(connect, list) else []
+        raise SessionError(errors.zenoh_open_message(reason, described, endpoints, free)) from None
     log.debug("session %s open (%s)", session.info.zid(), described)
     listener: Any = None
     try:

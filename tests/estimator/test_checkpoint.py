@@ -276,7 +276,7 @@ def test_the_service_resumes_only_from_a_checkpoint_of_its_own_flags(gyre, tmp_p
     caplog.clear()
     assert run(args) == 1  # no router: but it got as far as resuming
     assert "resuming from checkpoint" in caplog.text
-    assert "cannot open zenoh session" in caplog.text
+    assert "no zenoh router answers at" in caplog.text
 
 
 def test_save_is_atomic_when_the_rename_fails(saved, gyre, monkeypatch):

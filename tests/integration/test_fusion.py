@@ -438,4 +438,4 @@ def test_without_a_router_fusion_exits_1_at_once(free_port, caplog):
     started = time.monotonic()
     assert run(parser.parse_args(["-e", tcp_endpoint(free_port)])) == 1
     assert time.monotonic() - started < 5.0
-    assert "cannot open zenoh session" in caplog.text
+    assert "no zenoh router answers at" in caplog.text

@@ -127,7 +127,13 @@ def test_ps_without_a_router_fails_at_once(free_port):
     started = time.monotonic()
     result = run_ps("-e", tcp_endpoint(free_port))
     assert result.returncode == 1
-    assert "cannot open zenoh session" in result.stderr
+    # One line with the fix, and none of zenoh's Rust source paths.
+    endpoint = tcp_endpoint(free_port)
+    assert (
+        f"no zenoh router answers at {endpoint}: start one with `swarm router -l {endpoint}`"
+        in result.stderr
+    )
+    assert len(result.stderr.strip().splitlines()) == 1 and ".rs:" not in result.stderr
     assert result.stdout == ""
     assert time.monotonic() - started < 5.0
 
@@ -164,7 +170,9 @@ def test_router_exits_zero_on_signal(router, open_client, sig):
 def test_router_on_a_taken_port_exits_1(router, start_process):
     second = start_process(swarm_command("router", "--id", "second", "-l", router.endpoint))
     assert second.wait() == 1
-    assert "Address already in use" in second.output
+    assert f"{router.endpoint} is already in use" in second.output
+    assert "pick a free port, e.g. `--router tcp/127.0.0.1:" in second.output
+    assert ".rs:" not in second.output
 
 
 def test_in_process_router_serves_until_stopped(free_port):
@@ -189,7 +197,7 @@ def test_in_process_router_serves_until_stopped(free_port):
 
 
 def test_open_session_raises_session_error_without_router(free_port):
-    with pytest.raises(SessionError, match="cannot open zenoh session"):
+    with pytest.raises(SessionError, match="no zenoh router answers at"):
         with open_session(client_config(tcp_endpoint(free_port))):
             pass
 
