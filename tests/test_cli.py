@@ -1,0 +1,72 @@
+"""What every `swarm` command shares (swarm.cli): version, -v anywhere, completion, and one
+exit-code rule (2 usage, 1 run-time) with one-line errors. Real processes."""
+
+import os
+import subprocess
+
+from support.network import pick_free_udp_port, tcp_endpoint
+from support.processes import DEFAULT_TIMEOUT, REPO_ROOT, swarm_command
+
+
+def swarm(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        swarm_command(*args),
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=DEFAULT_TIMEOUT,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def test_version():
+    result = swarm("--version")
+    assert result.returncode == 0
+    assert result.stdout.startswith("flowswarm ")
+
+
+def test_verbose_after_the_subcommand_turns_on_debug(free_port, start_process):
+    endpoint = tcp_endpoint(free_port)
+    router = start_process(swarm_command("router", "-l", endpoint, "-v"), ready=r" DEBUG ")
+    router.wait_for_line(r"router \S+ ready")
+    assert router.stop() == 0
+
+
+def test_a_cfg_value_without_quotes_is_a_usage_error_with_the_fix():
+    result = swarm("ps", "--cfg", "mode:client")
+    assert result.returncode == 2
+    assert "strings need quotes (e.g. --cfg 'mode:\"client\"')" in result.stderr
+    assert ".rs:" not in result.stderr and "Json5Err" not in result.stderr
+
+
+def test_a_missing_config_file_is_a_usage_error_for_every_zenoh_command(tmp_path):
+    for command in ("ps", "router", "fusion"):
+        result = swarm(command, "-c", str(tmp_path / "none.json5"))
+        assert result.returncode == 2, (command, result.stderr)
+        assert "cannot read zenoh config file" in result.stderr
+        assert ".rs:" not in result.stderr
+
+
+def test_a_bad_mavlink_url_lists_the_accepted_forms(tmp_path):
+    result = swarm("mission", "download", "udpin:127.0.0.1:abc", str(tmp_path / "m.plan"))
+    assert result.returncode == 1
+    assert "bad MAVLink URL 'udpin:127.0.0.1:abc' (the port must be a number" in result.stderr
+    assert "use udpin:HOST:PORT, udpout:HOST:PORT" in result.stderr
+    assert "invalid literal" not in result.stderr
+    good = f"udpin:127.0.0.1:{pick_free_udp_port()}"
+    assert "bad MAVLink URL" not in swarm("mission", "clear", good, "--wait", "0.2").stderr
+
+
+def test_shell_completion_offers_the_options_of_a_subcommand(tmp_path):
+    out = tmp_path / "completions"
+    line = "swarm up --dr"
+    result = swarm(
+        env={
+            "_ARGCOMPLETE": "1",
+            "COMP_LINE": line,
+            "COMP_POINT": str(len(line)),
+            "_ARGCOMPLETE_STDOUT_FILENAME": str(out),
+        }
+    )
+    assert result.returncode == 0, result.stderr
+    assert out.read_text().split() == ["--dry-run"]
