@@ -368,7 +368,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--radius", type=float, default=0.2, metavar="M", help="goal radius of success (0.2)"
     )
-    parser.add_argument("--report", type=Path, metavar="FILE.json", help="write the outcome")
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE.json", help="write each boat's outcome here (JSON)"
+    )
     parser.add_argument(
         "--signing-keys",
         type=Path,
@@ -421,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
         wait_sets=args.wait_sets,
         deadline=args.deadline,
         radius=args.radius,
-        report=args.report,
+        report=args.out,
     )
 
 

@@ -438,7 +438,7 @@ class FusionService:
     # ------------------------------------------------------------------ reporting
 
     def stats(self) -> dict[str, Any]:
-        """The counters, as written to ``--stats`` (docs/fusion.md lists them).
+        """The counters, as written to ``--out`` (docs/fusion.md lists them).
 
         ``received`` = ``accepted`` + the sum of ``rejected`` (by reason; "late" and
         "duplicate" included).

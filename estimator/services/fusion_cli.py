@@ -124,7 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="on resuming, wait at most S s to hear every live sensor before asking for "
         "their history (default 2)",
     )
-    parser.add_argument("--stats", type=Path, metavar="FILE.json", help="write counters at exit")
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE.json", help="write the counters here at exit (JSON)"
+    )
     parser.add_argument(
         "--status-every", type=float, default=5.0, help="seconds between status lines (5)"
     )
@@ -149,10 +151,10 @@ def check_args(args: argparse.Namespace) -> None:
         folder = args.checkpoint.resolve().parent
         if not folder.is_dir() or not os.access(folder, os.W_OK):
             raise ValueError(f"--checkpoint: cannot write into {str(folder)!r}")
-    if args.stats is not None:
-        folder = args.stats.resolve().parent
+    if args.out is not None:
+        folder = args.out.resolve().parent
         if not folder.is_dir() or not os.access(folder, os.W_OK):
-            raise ValueError(f"--stats: cannot write into {str(folder)!r}")
+            raise ValueError(f"--out: cannot write into {str(folder)!r}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -216,11 +218,11 @@ def run(args: argparse.Namespace) -> int:
                 service.close()
                 stats = service.stats()
                 log.info("%s", service.status_line())
-                if args.stats is not None:
+                if args.out is not None:
                     try:
-                        write_json(args.stats, stats, sort_keys=True)
+                        write_json(args.out, stats, sort_keys=True)
                     except OSError as exc:
-                        log.error("cannot write --stats %s: %s", args.stats, exc)
+                        log.error("cannot write --out %s: %s", args.out, exc)
                         ok = False
     except SessionError as exc:
         log.error("%s", exc)

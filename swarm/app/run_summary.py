@@ -91,7 +91,7 @@ def record_replayed_truth(recorder: Recorder, replay: ReplaySpec) -> None:
 
 
 def read_stats(path: Path) -> dict[str, Any] | None:
-    """The fusion's stats file (``--stats``), None (and a warning) if it is missing or bad."""
+    """The fusion's stats file (its ``--out``), None (and a warning) if it is missing or bad."""
     try:
         stats = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -117,7 +117,7 @@ def test_plan_starts_router_then_services_then_world():
         "5",
         "--min-observed",
         "10",
-        "--stats",
+        "--out",
         "S.json",
         "--seed",
         "0",
@@ -265,7 +265,7 @@ def test_plan_passes_optional_settings_only_when_given():
     assert "--no-scale-eps" in fusion and "--centre" in fusion
     assert fusion[fusion.index("--period-x") + 1] == "2.5"
     assert fusion[fusion.index("--min-observed") + 1] == "20"
-    assert "--stats" not in fusion
+    assert "--out" not in fusion
 
 
 def test_a_scenario_without_world_or_fusion_runs_only_its_processes():

@@ -628,7 +628,7 @@ def test_summarise_ms():
         (["--period-x", "0"], "--period-x"),
         (["--status-every", "0"], "--status-every"),
         (["--id", "a/b"], "--id"),
-        (["--stats", "/nonexistent-dir/stats.json"], "--stats"),
+        (["--out", "/nonexistent-dir/stats.json"], "--out"),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )

@@ -144,7 +144,7 @@ def start_services(start_process, router, tmp_path):
     procs = {
         "fusion": start_process(
             swarm_command(
-                "fusion", *ep, "--stats", str(stats), "--status-every", "0.2",
+                "fusion", *ep, "--out", str(stats), "--status-every", "0.2",
                 "--min-observed", "3", "--n-features", "20",
             ),
             name="fusion",

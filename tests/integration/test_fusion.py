@@ -54,7 +54,7 @@ def gyre():
 def start_fusion(start_process, router, tmp_path, *args: str):
     stats = tmp_path / "fusion-stats.json"
     process = start_process(
-        swarm_command("fusion", "-e", router.endpoint, "--no-shm", "--stats", str(stats), *args),
+        swarm_command("fusion", "-e", router.endpoint, "--no-shm", "--out", str(stats), *args),
         ready="fusion ready",
         timeout=STARTUP_TIMEOUT,
         name="fusion",

@@ -94,7 +94,7 @@ def test_a_restarted_fusion_ends_with_the_sets_of_an_uninterrupted_one(
             # would be replayed from the history, and the two would differ.
             "--window",
             "20",
-            "--stats",
+            "--out",
             str(tmp_path / f"{name}.json"),
         )
         return start_process(argv, name=name)

@@ -55,7 +55,7 @@ def test_lost_boat_gets_nothing_until_it_returns_then_reaches_the_goal(
             "7:unaware",
             "--deadline",
             "200",
-            "--report",
+            "--out",
             str(report),
             "-e",
             router.endpoint,
@@ -99,7 +99,7 @@ def test_signed_missions_reach_a_boat_with_the_key_and_not_one_without(
         return start_process(
             swarm_command(
                 "planner", "--goal", *map(str, GOAL), "--boat", f"{boat_id}:unaware",
-                "--deadline", "100", "--signing-keys", str(keys_dir), "--report", str(report),
+                "--deadline", "100", "--signing-keys", str(keys_dir), "--out", str(report),
                 "-e", router.endpoint,
             ),
             ready="planner ready",

@@ -146,7 +146,7 @@ def _fusion(
     args += ["--solver", e.solver, "--n-features", e.n_features]
     args += _optional(("--period-x", e.period_x))
     args += ["--window", e.window, "--min-observed", f.min_observed]
-    args += _optional(("--stats", stats_file))
+    args += _optional(("--out", stats_file))
     args += ["--seed", e.seed]
     return c.node("fusion", f.id, args, r"fusion ready")
 
