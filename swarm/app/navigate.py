@@ -11,12 +11,14 @@ import argparse
 import json
 import logging
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from estimator import OnlineCoherentSets
 from planner import baselines, strategy
@@ -37,6 +39,7 @@ __all__ = [
     "draw_figure",
     "execute",
     "make_pairs",
+    "markdown",
     "run",
     "summarise",
 ]
@@ -213,6 +216,34 @@ def summarise(runs: dict[str, list[Run]], settings: Settings) -> dict:
     }
 
 
+def markdown(summary: dict) -> str:
+    """The README's table of a benchmark, rounded, and the ratios under it."""
+    lines = [
+        "| planner | success | median energy E (m^2/s) | median motor-on (s) | median time (s) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, st in summary["planners"].items():
+        cells = [
+            _fmt(st["success_rate"], ".2f"),
+            _fmt(st["energy_median"], ".3f"),
+            _fmt(st["motor_on_s_median"], ".1f"),
+            _fmt(st["time_s_median"], ".1f"),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"{summary['pairs']} pairs; where both succeed, the coherent boat's median energy is "
+        f"{_fmt(summary['coherent_energy_vs_unaware'], '.2f')} of the unaware boat's and "
+        f"{_fmt(summary['coherent_energy_vs_oracle'], '.2f')} of the oracle's; it succeeds on "
+        f"{summary['coherent_succeeds_where_unaware_fails']} pairs where the unaware boat fails.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def benchmark(settings: Settings) -> tuple[dict, dict]:
     """Run every planner on every pair; returns (summary, details for the figure)."""
     rng = np.random.default_rng(settings.seed)
@@ -228,14 +259,16 @@ def benchmark(settings: Settings) -> tuple[dict, dict]:
             noisy, rng, particles=settings.particles, steps=settings.steps,
             dt=settings.sample_dt, sigma=settings.sigma, n_sets=settings.n_sets,
         )  # fmt: skip
-        log.info("model %d: %s, sets in %.1f s", m, noisy, time.perf_counter() - began)
+        log.info("noisy model %d: coherent sets in %.1f s", m, time.perf_counter() - began)
+        log.debug("noisy model %d: %s", m, noisy)
         models.append((noisy, sets, estimator))
     runs: dict[str, list[Run]] = {name: [] for name in PLANNERS}
     missions: list[dict[str, list[MissionItem]]] = []
     per_pair = []
     params = strategy.StrategyParams(min_closing=settings.min_closing)
     escape = strategy.EscapeRule.from_params(params)
-    for k, (start_xy, goal) in enumerate(pairs):
+    bar = tqdm(pairs, desc="pairs", unit="pair", disable=None, file=sys.stderr)
+    for k, (start_xy, goal) in enumerate(bar):
         _, sets, _ = models[k % len(models)]
         heading = math.atan2(goal[1] - start_xy[1], goal[0] - start_xy[0])
         start = BoatState(start_xy[0], start_xy[1], heading)
@@ -264,8 +297,13 @@ def benchmark(settings: Settings) -> tuple[dict, dict]:
                 "motor_on_s": result.motor_on_s,
                 "time_s": result.time_s,
             }
-        log.info(
-            "pair %d: %s", k, {n: (row[n]["success"], round(row[n]["energy"], 3)) for n in PLANNERS}
+        log.debug(
+            "pair %d: %s",
+            k,
+            ", ".join(
+                f"{n} {'reached' if row[n]['success'] else 'failed'} E={row[n]['energy']:.3f}"
+                for n in PLANNERS
+            ),
         )
         per_pair.append(row)
     summary = summarise(runs, settings)
@@ -309,18 +347,25 @@ def draw_figure(details: dict, path: str | Path, pair: int = 0) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="JSON results file")
-    parser.add_argument("--figure", help="PNG of pair 0 (Fig. 9-like)")
+    defaults = Settings()
+    parser.add_argument("--out", required=True, metavar="FILE.json", help="results (JSON)")
+    parser.add_argument("--figure", metavar="FILE.png", help="figure of pair 0 (Fig. 9-like)")
     parser.add_argument("--quick", action="store_true", help="few pairs, one model (tests)")
-    parser.add_argument("--pairs", type=int, help="number of start/goal pairs")
-    parser.add_argument("--models", type=int, help="number of noisy flow models")
-    parser.add_argument("--seed", type=int, help="seed of everything drawn")
+    parser.add_argument(
+        "--pairs", type=int, help=f"number of start/goal pairs (default: {defaults.pairs})"
+    )
+    parser.add_argument(
+        "--models", type=int, help=f"number of noisy flow models (default: {defaults.models})"
+    )
+    parser.add_argument(
+        "--seed", type=int, help=f"seed of everything drawn (default: {defaults.seed})"
+    )
     parser.add_argument(
         "--min-closing",
         type=float,
         metavar="M/S",
         help="escape once the drift closes on the goal slower than this "
-        f"(default {strategy.StrategyParams.min_closing}; 0: only once it moves away)",
+        f"(default: {strategy.StrategyParams.min_closing}; 0: only once it moves away)",
     )
 
 
@@ -341,9 +386,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=2) + "\n")
-    log.info("wrote %s: %s", out, json.dumps(summary["planners"]))
+    written = [f"wrote {out}"]
     if args.figure:
         Path(args.figure).parent.mkdir(parents=True, exist_ok=True)
         draw_figure(details, args.figure)
-        log.info("wrote %s", args.figure)
+        written.append(f"wrote {args.figure}")
+    sys.stdout.write(markdown(summary) + "\n".join(written) + "\n")
     return 0

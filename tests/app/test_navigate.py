@@ -115,10 +115,20 @@ def test_make_pairs_are_seeded_and_spread(gyre):
             assert 0.3 <= x <= 4.2 and 0.3 <= y <= 2.7
 
 
-def test_quick_cli_writes_results_and_figure(tmp_path):
+def test_quick_cli_writes_results_and_figure(tmp_path, capsys):
     out, figure = tmp_path / "nav.json", tmp_path / "nav.png"
     code = cli.main(["navigate", "--quick", "--out", str(out), "--figure", str(figure)])
     assert code == 0
+    printed = capsys.readouterr().out.splitlines()  # the README's table, rounded
+    assert printed[0].startswith("| planner | success | median energy E (m^2/s) |")
+    assert [line.split(" | ")[0] for line in printed[2:5]] == [
+        "| coherent",
+        "| unaware",
+        "| oracle",
+    ]
+    assert all(len(cell.split(".")[-1]) <= 3 for cell in printed[2].split(" | ")[1:-1])
+    assert printed[-2:] == [f"wrote {out}", f"wrote {figure}"]
+    assert "{" not in "\n".join(printed)  # no Python reprs
     result = json.loads(out.read_text())
     assert result["pairs"] == 6 and len(result["per_pair"]) == 6
     assert set(result["planners"]) == {"coherent", "unaware", "oracle"}
