@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -39,6 +40,16 @@ OPERATORS = ("online", "offline")
 PAPER = {
     "double_gyre": {"offline": (0.981, 0.965, 0.964), "online": (0.967, 0.940, 0.945)},
     "bickley_jet": {"offline": (0.696, 0.559, 0.628), "online": (0.745, 0.585, 0.663)},
+}
+
+# How people read the code names, in tables and figures.
+FLOW_TITLES = {"double_gyre": "double gyre", "bickley_jet": "Bickley jet"}
+TRUTH_TITLES = {
+    "offline_final_lag": "offline operator at the true lag",
+    "online_all_snapshots": "online operator, all snapshots",
+    "transfer_final_lag": "transfer operator (Ulam) at the true lag",
+    "transfer_time_averaged": "transfer operator (Ulam), time-averaged",
+    "stream_function_cells": "stream-function cells",
 }
 
 # What the labels are scored against. The first two are the kernel operators' own last states
@@ -363,7 +374,14 @@ def main(
     for name in cases:
         case = quick_case(FULL_CASES[name]) if quick else FULL_CASES[name]
         case = replace(case, **(overrides or {}))
-        log.info("running %s", case)
+        log.info(
+            "%s: %s particles, t = 0..%g every %g, %s",
+            FLOW_TITLES.get(name, name),
+            case.particles,
+            case.horizon,
+            case.dt,
+            "quick size" if quick else "the paper's size",
+        )
         result = run_case(case, progress=progress)
         results[name] = (case, result)
         report[name] = summarise(case, result)
@@ -381,7 +399,7 @@ def main(
             "truth_seconds": {k: round(v, 1) for k, v in result.truth_seconds.items()},
             "seconds": round(result.seconds, 1),
         }
-        log.info("%s: %s (%.1f s)", name, report[name], result.seconds)
+        log.info("%s done in %.1f s", FLOW_TITLES.get(name, name), result.seconds)
     report["settings"] = settings
     report["variants"] = variants
     report["truths"] = truths
@@ -391,13 +409,32 @@ def main(
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2, default=_jsonable))
-    log.info("wrote %s", out)
+    written = [f"wrote {out}"]
     if figure is not None:
         from .figures import table1_figure
 
         table1_figure({name: (case, result) for name, (case, result) in results.items()}, figure)
-        log.info("wrote %s", figure)
+        written.append(f"wrote {figure}")
+    sys.stdout.write(markdown(report, cases) + "\n".join(written) + "\n")
     return 0
+
+
+def markdown(report: dict, cases: tuple[str, ...]) -> str:
+    """The README's Table I of a run, rounded to three decimals, beside the paper's."""
+    lines = [
+        "| flow | operator | ARI | homogeneity | V-measure | paper (ARI / hom. / V) |",
+        "|---|---|---:|---:|---:|---|",
+    ]
+    for name in cases:
+        for operator in ("offline", "online"):
+            ours = report[name][operator]
+            paper = PAPER.get(name, {}).get(operator)
+            cells = [f"{ours[m]:.3f}" for m in METRICS]
+            cells.append(" / ".join(f"{v:.3f}" for v in paper) if paper else "-")
+            lines.append(
+                f"| {FLOW_TITLES.get(name, name)} | {operator} | " + " | ".join(cells) + " |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def _jsonable(value):

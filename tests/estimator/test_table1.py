@@ -1,5 +1,7 @@
 """`swarm table1 --quick` end to end: the JSON the acceptance checks read, and the figure."""
 
+import contextlib
+import io
 import json
 
 import pytest
@@ -13,18 +15,36 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("table1")
-    code = main(
-        [
-            "table1",
-            "--quick",
-            "--out",
-            str(out / "t.json"),
-            "--figure",
-            str(out / "t.png"),
-            "--no-progress",
-        ]
-    )
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(
+            [
+                "table1",
+                "--quick",
+                "--out",
+                str(out / "t.json"),
+                "--figure",
+                str(out / "t.png"),
+                "--no-progress",
+            ]
+        )
+    (out / "stdout.txt").write_text(printed.getvalue())
     return code, out
+
+
+def test_prints_the_readme_table_rounded(quick_run):
+    lines = (quick_run[1] / "stdout.txt").read_text().splitlines()
+    assert (
+        lines[0] == "| flow | operator | ARI | homogeneity | V-measure | paper (ARI / hom. / V) |"
+    )
+    rows = [line.split(" | ") for line in lines[2:6]]
+    assert [(r[0], r[1]) for r in rows] == [
+        ("| double gyre", "offline"), ("| double gyre", "online"),
+        ("| Bickley jet", "offline"), ("| Bickley jet", "online"),
+    ]  # fmt: skip
+    assert all(len(cell) == 5 for r in rows for cell in r[2:5])  # 0.xyz
+    assert rows[0][5] == "0.981 / 0.965 / 0.964 |"
+    assert lines[-2:] == [f"wrote {quick_run[1] / 't.json'}", f"wrote {quick_run[1] / 't.png'}"]
 
 
 def test_writes_every_number_of_table1(quick_run):
