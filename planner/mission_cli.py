@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=15.0,
         metavar="S",
-        help="seconds to wait for the vehicle's heartbeat (default 15)",
+        help="seconds to wait for the vehicle's heartbeat (default: 15)",
     )
     common.add_argument(
         "--timeout",
@@ -41,13 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=ground.DEFAULT_TIMEOUT,
         metavar="S",
         help=f"seconds to wait for each answer before sending again "
-        f"(default {ground.DEFAULT_TIMEOUT})",
+        f"(default: {ground.DEFAULT_TIMEOUT})",
     )
     common.add_argument(
         "--retries",
         type=int,
         default=ground.DEFAULT_RETRIES,
-        help=f"re-sends before giving up (default {ground.DEFAULT_RETRIES})",
+        help=f"re-sends before giving up (default: {ground.DEFAULT_RETRIES})",
     )
     common.add_argument(
         "--signing-key",
@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--source-system",
         type=int,
         default=links.GCS_SYSTEM,
-        help=f"this ground station's system id (default {links.GCS_SYSTEM})",
+        help=f"this ground station's system id (default: {links.GCS_SYSTEM})",
     )
     add_zenoh_arguments(common)
     url_help = "pymavlink URL (udpin:127.0.0.1:14550, udpout:..., tcp:...) or zenoh:BOAT_ID"

@@ -210,7 +210,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs=3,
         default=DEFAULT_START,
         metavar=("X", "Y", "HEADING"),
-        help="start position (m) and heading (rad, counter-clockwise from +x; default "
+        help="start position (m) and heading (rad, counter-clockwise from +x; default: "
         f"{' '.join(map(str, DEFAULT_START))})",
     )
     parser.add_argument(
@@ -226,28 +226,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=boat.ACCEPTANCE_RADIUS,
         metavar="M",
-        help=f"waypoint radius when an item gives none (default {boat.ACCEPTANCE_RADIUS})",
+        help=f"waypoint radius when an item gives none (default: {boat.ACCEPTANCE_RADIUS})",
     )
     parser.add_argument(
         "--max-speed",
         type=float,
         default=boat.MAX_SPEED,
         metavar="M/S",
-        help=f"top speed through the water (default {boat.MAX_SPEED})",
+        help=f"top speed through the water (default: {boat.MAX_SPEED})",
     )
     parser.add_argument(
         "--max-turn-rate",
         type=float,
         default=boat.MAX_TURN_RATE,
         metavar="RAD/S",
-        help=f"turn-rate limit (default {boat.MAX_TURN_RATE})",
+        help=f"turn-rate limit (default: {boat.MAX_TURN_RATE})",
     )
-    parser.add_argument("--dt", type=float, default=0.1, help="simulation step, s (default 0.1)")
+    parser.add_argument("--dt", type=float, default=0.1, help="simulation step, s (default: 0.1)")
     parser.add_argument(
         "--time-scale",
         type=float,
         default=1.0,
-        help="simulated seconds per wall-clock second (default 1: real time)",
+        help="simulated seconds per wall-clock second (default: 1, real time)",
     )
     parser.add_argument(
         "--moored",

@@ -101,10 +101,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_drift_arguments(parser, "drifter")
     parser.add_argument(
-        "--every", type=int, default=1, metavar="K", help="report every K-th world step (1)"
+        "--every", type=int, default=1, metavar="K", help="report every K-th world step"
     )
     parser.add_argument(
-        "--dropout", type=float, default=0.0, metavar="P", help="fixes the uplink drops (0)"
+        "--dropout", type=float, default=0.0, metavar="P", help="fixes the uplink drops"
     )
     add_history_arguments(parser, "fixes")
     add_zenoh_arguments(parser)

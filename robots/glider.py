@@ -161,7 +161,7 @@ def add_drift_arguments(parser: argparse.ArgumentParser, what: str) -> None:
         "--start", type=float, nargs=2, required=True, metavar=("X", "Y"), help="start position"
     )
     parser.add_argument(
-        "--noise", type=float, default=0.0, metavar="SIGMA", help="position noise std (default 0)"
+        "--noise", type=float, default=0.0, metavar="SIGMA", help="position noise std (default: 0)"
     )
     parser.add_argument(
         "--seed", type=int, help="seed (with the id; default: derived from the id alone)"

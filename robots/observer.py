@@ -255,10 +255,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the domain a moving field of view stays in",
     )
     parser.add_argument(
-        "--noise", type=float, default=0.0, metavar="SIGMA", help="position noise std (default 0)"
+        "--noise", type=float, default=0.0, metavar="SIGMA", help="position noise std (default: 0)"
     )
     parser.add_argument(
-        "--miss", type=float, default=0.0, metavar="P", help="miss probability (default 0)"
+        "--miss", type=float, default=0.0, metavar="P", help="miss probability (default: 0)"
     )
     parser.add_argument(
         "--every", type=int, default=1, metavar="K", help="observe every K-th world step"

@@ -138,9 +138,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--id", required=True, help="observer id (one key chunk)")
     parser.add_argument(
-        "--speed", type=float, default=1.0, help="times real time (default 1: real time)"
+        "--speed", type=float, default=1.0, help="times real time (default: 1, real time)"
     )
-    parser.add_argument("--start", type=float, default=0.0, help="first second replayed (0)")
+    parser.add_argument("--start", type=float, default=0.0, help="first second replayed")
     parser.add_argument("--end", type=float, help="replay up to this second (default: the end)")
     parser.add_argument(
         "--fov",
@@ -149,8 +149,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("XMIN", "XMAX", "YMIN", "YMAX"),
         help="field of view in metres (default: the whole scene)",
     )
-    parser.add_argument("--noise", type=float, default=0.0, metavar="SIGMA", help="m (0)")
-    parser.add_argument("--miss", type=float, default=0.0, metavar="P", help="(0)")
+    parser.add_argument("--noise", type=float, default=0.0, metavar="SIGMA", help="m")
+    parser.add_argument(
+        "--miss", type=float, default=0.0, metavar="P", help="probability of missing a detection"
+    )
     parser.add_argument("--seed", type=int, help="noise/miss seed (with the id)")
     add_timing_arguments(parser)
     parser.add_argument(
@@ -160,11 +162,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ROLE/ID",
         help="wait for this process's presence (and a subscriber) before the first frame",
     )
+    parser.add_argument("--wait-timeout", type=float, default=30.0, help="seconds to wait for them")
     parser.add_argument(
-        "--wait-timeout", type=float, default=30.0, help="seconds to wait for them (30)"
-    )
-    parser.add_argument(
-        "--linger", type=float, default=0.0, help="seconds to stay after the last frame (0)"
+        "--linger", type=float, default=0.0, help="seconds to stay after the last frame"
     )
     add_zenoh_arguments(parser)
 

@@ -66,14 +66,14 @@ def add_history_arguments(parser: argparse.ArgumentParser, what: str) -> None:
         default=DEFAULT_ITEMS,
         metavar="N",
         help=f"keep the last N published {what} for a restarted fusion to catch up "
-        f"(0: none; default {DEFAULT_ITEMS})",
+        f"(0: none; default: {DEFAULT_ITEMS})",
     )
     parser.add_argument(
         "--history-mb",
         type=float,
         default=DEFAULT_BYTES / 2**20,
         metavar="MB",
-        help=f"and at most MB MiB of them (default {DEFAULT_BYTES / 2**20:g})",
+        help=f"and at most MB MiB of them (default: {DEFAULT_BYTES / 2**20:g})",
     )
 
 

@@ -23,6 +23,25 @@ from swarm.wire import errors
 USAGE_ERROR = 2
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every ``--help`` writes defaults one way, ``(default: X)``: added here to any option
+    with a default whose help does not already state it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        help_ = action.help or ""
+        default = action.default
+        if (
+            "default" in help_
+            or default is None
+            or default is False
+            or default is argparse.SUPPRESS
+            or default == []
+            or not action.option_strings
+        ):
+            return action.help
+        return f"{help_} (default: {default})".lstrip()
+
+
 def version() -> str:
     try:
         return metadata.version("flowswarm")
@@ -34,7 +53,7 @@ def _top_parser(with_command: bool = True) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="swarm",
         description="Robot teams in flows: online coherent sets over Eclipse Zenoh.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
         epilog="commands:\n"
         + "\n".join(f"  {name:<11} {help_}" for name, (_, help_) in COMMANDS.items())
         + "\n\n`swarm COMMAND --help` for a command's options. Exit codes: 0 done, 1 a "
@@ -54,13 +73,27 @@ def _add_verbose(parser: argparse.ArgumentParser) -> None:
 def _command_parser(name: str) -> tuple[argparse.ArgumentParser, object]:
     module_name, help_ = COMMANDS[name]
     module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"swarm {name}", description=help_)
+    parser = argparse.ArgumentParser(
+        prog=f"swarm {name}", description=help_, formatter_class=HelpFormatter
+    )
     module.add_arguments(parser)  # type: ignore[attr-defined]
+    for sub in subparsers(parser):  # argparse does not pass the formatter down
+        sub.formatter_class = HelpFormatter
     try:
         _add_verbose(parser)  # also accepted after the subcommand
     except argparse.ArgumentError:  # the command has a -v of its own
         pass
     return parser, module
+
+
+def subparsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """Every parser below ``parser`` (``swarm mission upload``, ``swarm bench swarm``, ...)."""
+    out: list[argparse.ArgumentParser] = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out += [sub, *subparsers(sub)]
+    return out
 
 
 def _complete() -> None:

@@ -70,3 +70,21 @@ def test_shell_completion_offers_the_options_of_a_subcommand(tmp_path):
     )
     assert result.returncode == 0, result.stderr
     assert out.read_text().split() == ["--dry-run"]
+
+
+def test_every_help_writes_defaults_one_way():
+    """``(default: X)`` in every command's --help, never ``(default X)`` or a bare ``(X)``."""
+    import re
+
+    from swarm import cli
+    from swarm.app.commands import COMMANDS
+
+    stated = 0
+    for name in COMMANDS:
+        parser, _ = cli._command_parser(name)
+        for each in (parser, *cli.subparsers(parser)):
+            text = " ".join(each.format_help().split())
+            assert not re.search(r"\(default [^:]|; default \d", text), each.prog
+            assert not re.search(r"\([\d.e-]+\) \(default:", text), each.prog
+            stated += "(default: " in text
+    assert stated > len(COMMANDS)

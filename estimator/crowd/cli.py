@@ -60,7 +60,7 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, *, single_window: bo
         return None if single_window else default
 
     if single_window:
-        p.add_argument("--steps", type=int, help=f"bins in the window ({d.steps})")
+        p.add_argument("--steps", type=int, help="bins in the window")
     p.add_argument(
         "--stride", type=int, default=chosen(d.stride),
         help=f"annotation steps per bin (paper: {d.stride})",
@@ -82,30 +82,26 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, *, single_window: bo
         choices=FILLS,
         default=d.fill,
         help="outside its track a pedestrian is held at its first/last position, or "
-        f"missing (NaN) for the estimator ({d.fill})",
+        "missing (NaN) for the estimator",
     )
-    p.add_argument("--min-seen", type=int, default=d.min_seen, help="bins a pedestrian needs (1)")
+    p.add_argument("--min-seen", type=int, default=d.min_seen, help="bins a pedestrian needs")
     e = parser.add_argument_group("estimator")
-    e.add_argument("--n-sets", type=int, default=d.n_sets, help=f"({d.n_sets})")
-    e.add_argument(
-        "--n-eigenvectors", type=int, default=d.n_eigenvectors, help=f"({d.n_eigenvectors})"
-    )
-    e.add_argument("--degree", type=int, default=d.degree, help="polynomial kernel degree (2)")
-    e.add_argument("--coef0", type=float, default=d.coef0, help="polynomial kernel offset (1)")
-    e.add_argument("--eps", type=float, default=d.eps, help=f"regulariser ({d.eps:g})")
+    e.add_argument("--n-sets", type=int, default=d.n_sets, help="n sets")
+    e.add_argument("--n-eigenvectors", type=int, default=d.n_eigenvectors, help="n eigenvectors")
+    e.add_argument("--degree", type=int, default=d.degree, help="polynomial kernel degree")
+    e.add_argument("--coef0", type=float, default=d.coef0, help="polynomial kernel offset")
+    e.add_argument("--eps", type=float, default=d.eps, help="regulariser")
     e.add_argument("--no-scale-eps", action="store_true", help="eps, not n * eps")
     e.add_argument("--centre-gram", action="store_true", help="centre the Gram matrices")
     e.add_argument(
         "--no-centre-coordinates", action="store_true", help="keep the data's own origin"
     )
-    e.add_argument("--solver", choices=SOLVERS, default=d.solver, help=f"({d.solver})")
-    e.add_argument(
-        "--n-features", type=int, default=d.n_features, help=f"Nystrom landmarks ({d.n_features})"
-    )
-    e.add_argument("--seed", type=int, default=d.seed, help="estimator and chance seed (0)")
+    e.add_argument("--solver", choices=SOLVERS, default=d.solver, help="solver")
+    e.add_argument("--n-features", type=int, default=d.n_features, help="Nystrom landmarks")
+    e.add_argument("--seed", type=int, default=d.seed, help="estimator and chance seed")
     o = parser.add_argument_group("online")
-    o.add_argument("--window", type=int, default=d.window, help=f"bins kept ({d.window})")
-    o.add_argument("--decay", type=float, default=d.decay, help="weight decay per bin (1)")
+    o.add_argument("--window", type=int, default=d.window, help="bins kept")
+    o.add_argument("--decay", type=float, default=d.decay, help="weight decay per bin")
     if single_window:
         o.add_argument("--no-online", action="store_true", help="the single window only")
     k = parser.add_argument_group("regions")
@@ -117,13 +113,18 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, *, single_window: bo
         "--edge", type=float, default=chosen(d.edge),
         help=f"metres from the scene's boundary (paper: {d.edge:g})",
     )  # fmt: skip
-    k.add_argument("--majority", type=float, default=d.majority, help="(0.5)")
+    k.add_argument(
+        "--majority",
+        type=float,
+        default=d.majority,
+        help="fraction of a set's members waiting, entering or exiting that sets its kind",
+    )
     if single_window:
         parser.add_argument(
             "--chance-draws",
             type=int,
             default=d.chance_draws,
-            help=f"random sets drawn for the chance baseline ({d.chance_draws})",
+            help="random sets drawn for the chance baseline",
         )
 
 

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="crowd", help="service id (default: crowd)")
-    parser.add_argument("--dt", type=float, default=0.4, help="annotation step, s (0.4)")
+    parser.add_argument("--dt", type=float, default=0.4, help="annotation step, s")
     add_protocol_arguments(parser, single_window=False)
     parser.add_argument("--out", type=Path, metavar="FILE.json", help="latest estimate at exit")
     parser.add_argument(
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--exit-when-done", action="store_true", help="exit 0 once the data has ended"
     )
-    parser.add_argument("--status-every", type=float, default=5.0, help="seconds (5)")
+    parser.add_argument("--status-every", type=float, default=5.0, help="seconds")
     add_zenoh_arguments(parser)
 
 

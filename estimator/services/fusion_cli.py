@@ -63,8 +63,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     est = parser.add_argument_group("estimator")
     est.add_argument("--n-sets", type=int, default=3, help="coherent sets (default: 3)")
     est.add_argument("--kernel", choices=KERNELS, default="gaussian", help="(default: gaussian)")
-    est.add_argument("--sigma", type=float, default=0.75, help="Gaussian bandwidth (0.75)")
-    est.add_argument("--eps", type=float, default=1e-5, help="regulariser (default: 1e-5)")
+    # Not OnlineCoherentSets()'s sigma 1.0 and eps 1e-3, neutral choices for data of any
+    # scale: the service's defaults are the double gyre's of Table I (its domain is 2 x 1).
+    est.add_argument(
+        "--sigma",
+        type=float,
+        default=0.75,
+        help="Gaussian bandwidth, in the flow's length unit (default: 0.75, the double "
+        "gyre's; OnlineCoherentSets() has 1.0)",
+    )
+    est.add_argument(
+        "--eps",
+        type=float,
+        default=1e-5,
+        help="regulariser (default: 1e-5, the paper's n * eps on the double gyre; "
+        "OnlineCoherentSets() has 1e-3)",
+    )
     est.add_argument(
         "--no-scale-eps",
         action="store_true",
@@ -72,18 +86,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     est.add_argument("--centre", action="store_true", help="centre the Gram matrices")
     est.add_argument("--solver", choices=SOLVERS, default="nystrom", help="(default: nystrom)")
-    est.add_argument("--n-features", type=int, default=100, help="Nystrom landmarks (100)")
+    est.add_argument("--n-features", type=int, default=100, help="Nystrom landmarks")
     est.add_argument(
         "--period-x", type=float, metavar="P", help="the domain wraps in x with period P"
     )
-    est.add_argument("--seed", type=int, default=0, help="landmarks and k-means seed (0)")
+    est.add_argument("--seed", type=int, default=0, help="landmarks and k-means seed")
     asm = parser.add_argument_group("assembly")
     asm.add_argument(
         "--window",
         type=int,
         default=5,
         help="a time is released once messages for more than this many later world times "
-        "came (or every live source reported); default 5",
+        "came (or every live source reported; default: 5)",
     )
     asm.add_argument(
         "--min-observed",
@@ -113,7 +127,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=10,
         metavar="N",
-        help="snapshots fused between checkpoints (default 10; also one after the "
+        help="snapshots fused between checkpoints (default: 10; also one after the "
         "reference and one at exit)",
     )
     ck.add_argument(
@@ -122,13 +136,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=2.0,
         metavar="S",
         help="on resuming, wait at most S s to hear every live sensor before asking for "
-        "their history (default 2)",
+        "their history (default: 2)",
     )
     parser.add_argument(
         "--out", type=Path, metavar="FILE.json", help="write the counters here at exit (JSON)"
     )
     parser.add_argument(
-        "--status-every", type=float, default=5.0, help="seconds between status lines (5)"
+        "--status-every", type=float, default=5.0, help="seconds between status lines"
     )
     add_zenoh_arguments(parser)
 

@@ -214,10 +214,10 @@ def table(cases: dict[str, Any], baseline: dict[str, Any] | None) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help="JSON file to write")
     parser.add_argument(
-        "--repeats", type=int, default=15, help="timed runs per figure (median; default 15)"
+        "--repeats", type=int, default=15, help="timed runs per figure (median; default: 15)"
     )
     parser.add_argument(
-        "--min-run-ms", type=float, default=20.0, help="shortest timed run (default 20 ms)"
+        "--min-run-ms", type=float, default=20.0, help="shortest timed run (default: 20 ms)"
     )
     parser.add_argument(
         "--schemas",

@@ -1,6 +1,6 @@
 """`swarm bench swarm`: the whole swarm as real processes, measured while it runs.
 
-It runs a scenario (default ``deploy/bench_swarm.toml``) with the launcher of ``swarm up``
+It runs a scenario (default: ``deploy/bench_swarm.toml``) with the launcher of ``swarm up``
 on a free port for ``--seconds`` of world time, samples every process's memory and CPU
 (/proc) and the launcher's monitor while it runs, and writes the figures of
 swarm.app.bench_swarm_analysis (latency, traffic, dropped snapshots, memory, backlog and
@@ -358,7 +358,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds",
         type=float,
         default=None,
-        help="world time to run, s (world steps = seconds * rate); default 130 (quick: 8)",
+        help="world time to run, s (world steps = seconds * rate) (default: 130; quick: 8)",
     )
     parser.add_argument(
         "--quick",

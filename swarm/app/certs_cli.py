@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(always: {', '.join(DEFAULT_HOSTS)})",
     )
     parser.add_argument(
-        "--days", type=int, default=DEFAULT_DAYS, help=f"validity (default {DEFAULT_DAYS})"
+        "--days", type=int, default=DEFAULT_DAYS, help=f"validity (default: {DEFAULT_DAYS})"
     )
     parser.add_argument(
         "--renew", action="store_true", help="issue every certificate again (the CA is kept)"

@@ -1,6 +1,6 @@
 """`swarm ps`: list the live processes of the swarm (their presence tokens).
 
-Connects as a client to the router (default tcp/127.0.0.1:7447) and does not declare a
+Connects as a client to the router (default: tcp/127.0.0.1:7447) and does not declare a
 token of its own, so it lists only the processes that are really running.
 """
 

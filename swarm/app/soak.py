@@ -400,20 +400,20 @@ def _not_ready(child: Child) -> RuntimeError:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="JSON file to write")
     parser.add_argument(
-        "--minutes", type=float, default=None, help="world time to run (default 10; quick 0.5)"
+        "--minutes", type=float, default=None, help="world time to run (default: 10; quick 0.5)"
     )
     parser.add_argument(
         "--quick",
         action="store_true",
         help="2,000 particles, 2 observers, 1 glider, 30 s, a kill every ~6 s",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the kills (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the kills (default: 0)")
     parser.add_argument(
         "--kill-every",
         type=float,
         default=None,
         metavar="S",
-        help="mean seconds between kills (default 20; quick 6)",
+        help="mean seconds between kills (default: 20; quick 6)",
     )
     parser.add_argument(
         "--scenario",

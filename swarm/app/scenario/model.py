@@ -221,7 +221,7 @@ class Scenario:
     def last_observed_t(self) -> float | None:
         """World time of the last step any observer looks at (None without a clock).
 
-        Observers observe steps that are multiples of their ``every`` (default 1); with
+        Observers observe steps that are multiples of their ``every`` (default: 1); with
         gliders only, every step counts; a replay ends at its recording's last time.
         """
         if self.replay is not None:
