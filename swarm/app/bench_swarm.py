@@ -36,6 +36,7 @@ from swarm.app.bench_swarm_analysis import (
     fmt,
     markdown,
     parse_line,
+    verdict,
 )
 from swarm.app.scenario import Scenario
 from swarm.wire import jsonio
@@ -420,7 +421,7 @@ def run(args: argparse.Namespace) -> int:
             t["op"],
             t["target"],
             fmt(t["measured"], ".4g"),
-            "met" if t["met"] else "NOT met",
+            {"yes": "met", "NO": "NOT met"}.get(verdict(t), verdict(t)),
         )
     sys.stdout.write(markdown(results) + "\n")
     sys.stdout.flush()

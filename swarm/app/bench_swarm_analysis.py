@@ -26,6 +26,13 @@ TARGETS: Mapping[str, tuple[float, str]] = {
     "memory_slope_mb_per_min": (1.0, "<="),
     "lag_slope_steps_per_min": (2.0, "<="),
 }
+# The shortest steady part (s) that can measure a target: a slope fitted over a few seconds
+# is noise (a single allocation or one late step moves it past the bound), so a shorter run
+# (`--quick`) reports the value and does not judge it. The latency needs no minimum.
+MIN_STEADY_S: Mapping[str, float] = {
+    "memory_slope_mb_per_min": 60.0,
+    "lag_slope_steps_per_min": 60.0,
+}
 
 
 # Monitor kinds (swarm.app.evaluation) -> key classes of the JSON: a sensor role's class is
@@ -209,15 +216,41 @@ def process_order(name: str) -> tuple[int, str]:
     return (order.index(role) if role in order else len(order), name)
 
 
-def evaluate_targets(measured: Mapping[str, float | None]) -> dict[str, Any]:
-    """``{name: {"target", "op", "measured", "met"}}``; a missing measurement is not met."""
+def evaluate_targets(
+    measured: Mapping[str, float | None], steady_s: float | None = None
+) -> dict[str, Any]:
+    """``{name: {"target", "op", "measured", "met", "judged"}}``; a missing measurement is
+    not met. With ``steady_s`` shorter than a target's MIN_STEADY_S the target is not
+    judged: ``met`` is None and ``why`` says so."""
     out: dict[str, Any] = {}
     for name, (bound, op) in TARGETS.items():
         value = measured.get(name)
         ok = value is not None and math.isfinite(value)
         met = ok and (value <= bound if op == "<=" else value >= bound)  # type: ignore[operator]
-        out[name] = {"target": bound, "op": op, "measured": value, "met": bool(met)}
+        entry: dict[str, Any] = {"target": bound, "op": op, "measured": value, "met": bool(met)}
+        needed = MIN_STEADY_S.get(name, 0.0)
+        entry["judged"] = steady_s is None or steady_s >= needed
+        if not entry["judged"]:
+            entry["met"] = None
+            entry["why"] = f"{steady_s:.0f} s of steady run, {needed:.0f} s needed"
+        out[name] = entry
     return out
+
+
+def verdict(target: Mapping[str, Any]) -> str:
+    """``yes``, ``NO`` or ``not judged (why)``: the met column of the table and the log."""
+    if target.get("met") is None:
+        return f"not judged ({target.get('why')})"
+    return "yes" if target["met"] else "NO"
+
+
+def _steady_seconds(
+    warmup: float, world_done: float | None, samples: Sequence[Sample]
+) -> float | None:
+    """How long the steady part lasted: from the warm-up to the world's end (or the last
+    sample); None when nothing tells."""
+    end = world_done if world_done is not None else (samples[-1].t if samples else None)
+    return None if end is None else max(0.0, end - warmup)
 
 
 def finite(value: Any) -> float | None:
@@ -363,7 +396,7 @@ def analyse(
         },
         "ari_vs_offline_truth": fusion.get("ari_vs_offline_truth"),
         "evaluation_s": (fusion.get("evaluation") or {}).get("seconds"),
-        "targets": evaluate_targets(measured),
+        "targets": evaluate_targets(measured, _steady_seconds(warmup, done, samples)),
     }
 
 
@@ -486,7 +519,6 @@ def markdown(results: Mapping[str, Any]) -> str:
     lines += ["", "| target | bound | measured | met |", "|---|---:|---:|---|"]
     for name, t in results["targets"].items():
         lines.append(
-            f"| {name} | {t['op']} {t['target']:g} | {fmt(t['measured'], '.3g')} "
-            f"| {'yes' if t['met'] else 'NO'} |"
+            f"| {name} | {t['op']} {t['target']:g} | {fmt(t['measured'], '.3g')} | {verdict(t)} |"
         )
     return "\n".join(lines)

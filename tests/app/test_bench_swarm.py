@@ -119,6 +119,20 @@ def test_targets_follow_the_numbers():
     assert targets["latency_p95_beyond_update_ms"]["met"] is True
     assert targets["memory_slope_mb_per_min"]["met"] is False
     assert targets["lag_slope_steps_per_min"]["met"] is False  # not measured: not met
+    assert all(t["judged"] for t in targets.values())
+
+
+def test_a_run_too_short_for_a_slope_does_not_judge_it():
+    measured = {"latency_p95_beyond_update_ms": 10.0, "memory_slope_mb_per_min": 50.0}
+    measured["lag_slope_steps_per_min"] = 0.0
+    targets = analysis.evaluate_targets(measured, steady_s=6.0)
+    assert targets["latency_p95_beyond_update_ms"]["met"] is True
+    for name in ("memory_slope_mb_per_min", "lag_slope_steps_per_min"):
+        assert targets[name]["met"] is None and not targets[name]["judged"]
+        assert targets[name]["why"] == "6 s of steady run, 60 s needed"
+        assert analysis.verdict(targets[name]) == "not judged (6 s of steady run, 60 s needed)"
+    long_enough = analysis.evaluate_targets(measured, steady_s=120.0)
+    assert long_enough["memory_slope_mb_per_min"]["met"] is False
 
 
 def test_bench_scenario_quick_sizes():
@@ -187,7 +201,10 @@ def test_analyse_made_up_samples():
     lag = out["backlog"]["lag_steps"]
     assert lag["mean"] == pytest.approx(2.0)
     assert lag["slope_steps_per_min"] == pytest.approx(0.0, abs=1e-9)
-    assert out["targets"]["lag_slope_steps_per_min"]["met"] is True
+    lag_target = out["targets"]["lag_slope_steps_per_min"]
+    assert lag_target["met"] is None  # the world ran 20 s: too short to judge a slope
+    assert lag_target["why"] == f"{20 - settings.warmup:.0f} s of steady run, 60 s needed"
+    assert out["targets"]["latency_p95_beyond_update_ms"]["met"] is True
 
 
 # --------------------------------------------------------------------------------------
@@ -280,7 +297,10 @@ def test_quick_run_writes_consistent_results(tmp_path):
     assert set(r["targets"]) == set(analysis.TARGETS)
     for name, t in r["targets"].items():
         assert _finite(t["measured"]), name
-        assert t["met"] == (t["measured"] <= t["target"]), name
+        if name in analysis.MIN_STEADY_S:  # a quick run is too short to judge a slope
+            assert t["met"] is None and "not judged" in analysis.verdict(t), name
+        else:
+            assert t["met"] == (t["measured"] <= t["target"]), name
     worst = r["memory_mb"][r["memory_worst_process"]]["slope_mb_per_min"]
     assert r["targets"]["memory_slope_mb_per_min"]["measured"] == pytest.approx(worst)
 
