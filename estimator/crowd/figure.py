@@ -11,9 +11,16 @@ import numpy as np
 
 from estimator.crowd import CrowdEstimate, CrowdFit
 from estimator.crowd.regions import KINDS, Region
+from swarm.wire.colours import set_colour
 
-KIND_COLOURS = {"entry": "tab:green", "exit": "tab:red", "waiting": "tab:blue", "other": "0.5"}
-SET_COLOURS = ("tab:orange", "tab:purple", "tab:cyan", "tab:olive", "tab:pink", "tab:brown")
+# Kinds are not sets: drawn in black and greys with their own line styles, so the set
+# palette (swarm.wire.colours, the same in every figure) means sets alone.
+KIND_STYLES = {
+    "entry": ("black", "-"),
+    "exit": ("black", "--"),
+    "waiting": ("0.45", "-"),
+    "other": ("0.65", ":"),
+}
 
 
 def draw_figure(result: dict[str, Any], sequence, path: Path) -> None:
@@ -66,7 +73,7 @@ def _draw_scene(ax, fit: CrowdFit, regions: list[Region], scene, sequence) -> No
     lo, hi = window.start_t, window.end_t
     colour = {}
     for r in regions:
-        colour[r.label] = SET_COLOURS[r.label % len(SET_COLOURS)]
+        colour[r.label] = set_colour(r.label)
     in_window = (sequence.times >= lo) & (sequence.times < hi)
     for pid, label in zip(fit.ids.tolist(), fit.labels.tolist(), strict=True):
         rows = np.flatnonzero(in_window & (sequence.ids == pid))
@@ -118,7 +125,8 @@ def _draw_online(ax_kinds, ax_groups, estimates: list[CrowdEstimate], series) ->
     t = np.array([e.t for e in estimates])
     for kind in KINDS:
         counts = [sum(len(r.members) for r in e.regions if r.kind == kind) for e in estimates]
-        ax_kinds.plot(t, counts, color=KIND_COLOURS[kind], label=kind, lw=1.2)
+        tone, style = KIND_STYLES[kind]
+        ax_kinds.plot(t, counts, style, color=tone, label=kind, lw=1.2)
     ax_kinds.set_ylabel("pedestrians in sets of each kind")
     ax_kinds.set_title("online estimate (sliding window), after every bin", fontsize=9)
     ax_kinds.legend(fontsize=7, ncol=4)

@@ -271,17 +271,27 @@ def fusion_summary(
     min_observed: int,
     stats: Mapping[str, Any] | None,
     figure: Path | None = None,
+    figure_options: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``fusion`` part of the launcher's summary; with ``figure``, also a PNG of the
-    fusion's final sets beside the offline truth."""
+    fusion's final sets beside the offline truth (``figure_options``: the units and fields
+    of view of estimator.figures.sets_beside_truth_figure)."""
     evaluation = ari_vs_offline_truth(recorder, estimator_params, min_observed)
+    final = recorder.last_sets
     if figure is not None and "arrays" in evaluation:
         from estimator.figures import sets_beside_truth_figure
 
         positions, fused, truth_labels = evaluation["arrays"]
-        sets_beside_truth_figure(positions, fused, truth_labels, evaluation["ari"], figure)
-        log.info("wrote %s", figure)
-    final = recorder.last_sets
+        sets_beside_truth_figure(
+            positions,
+            fused,
+            truth_labels,
+            evaluation["ari"],
+            figure,
+            t=None if final is None else final.t,
+            **(figure_options or {}),
+        )
+        log.debug("wrote %s", figure)
     published = recorder.sets_count
     if stats is not None and isinstance(stats.get("updates_published"), int):
         published = stats["updates_published"]

@@ -329,7 +329,7 @@ def draw_figure(details: dict, path: str | Path, pair: int = 0) -> None:
         boats.append(
             BoatPath(
                 name,
-                f"{name} ({tag}, E={r.energy:.3f}, {r.time_s:.0f} s)",
+                f"{name} ({tag}, E = {r.energy:.3f} m^2/s, {r.time_s:.0f} s)",
                 r.track,
                 waypoints.reshape(-1, 2),
             )

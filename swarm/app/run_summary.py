@@ -22,6 +22,10 @@ from swarm.wire import schemas
 
 log = logging.getLogger(__name__)
 
+# The length unit of each flow's coordinates, for the figures' axes (the double gyre is
+# nondimensional). Better read from the flow registry, robots.flows.FLOWS, once it has them.
+LENGTH_UNITS = {"tank": "m", "bickley_jet": "Mm"}
+
 
 def summarise(
     scenario: Scenario,
@@ -117,7 +121,15 @@ def evaluate_fusion(
     fusion = scenario.fusion or FusionSpec()
     try:
         return fusion_summary(
-            recorder, estimator.estimator_params(), fusion.min_observed, stats, figure
+            recorder,
+            estimator.estimator_params(),
+            fusion.min_observed,
+            stats,
+            figure,
+            figure_options={
+                "units": None if scenario.world is None else LENGTH_UNITS.get(scenario.world.flow),
+                "fields_of_view": [o.fov for o in scenario.observers],
+            },
         )
     except Exception:  # a failed evaluation must not lose the rest of the summary
         log.exception("evaluating the fusion failed")
@@ -153,7 +165,7 @@ def draw_missions_figure(
     boats = [
         BoatPath(
             m.planner,
-            f"boat {boat}, {m.planner}: {m.state} (E={m.effort:.3f}, {m.time_s:.0f} s)",
+            f"boat {boat}, {m.planner}: {m.state} (E = {m.effort:.3f} m^2/s, {m.time_s:.0f} s)",
             m.track,
             m.waypoints,
         )
@@ -171,6 +183,7 @@ def draw_missions_figure(
             start=first.start,
             goal=first.goal,
             title="Tank: fused coherent sets (noisy model) and the boats in the true flow",
+            sets_time=recorder.last_sets.t if recorder.last_sets is not None else None,
         )
         log.debug("wrote %s", figure)
         return True
