@@ -51,6 +51,8 @@ TRUTH_TITLES = {
     "transfer_time_averaged": "transfer operator (Ulam), time-averaged",
     "stream_function_cells": "stream-function cells",
 }
+# (length, time) units of each flow: the double gyre is nondimensional, the jet in Mm, days.
+FLOW_UNITS = {"double_gyre": ("", ""), "bickley_jet": ("Mm", "days")}
 
 # What the labels are scored against. The first two are the kernel operators' own last states
 # (each is built to favour its own operator); the next two come from Ulam's box
@@ -375,9 +377,9 @@ def main(
         case = quick_case(FULL_CASES[name]) if quick else FULL_CASES[name]
         case = replace(case, **(overrides or {}))
         log.info(
-            "%s: %s particles, t = 0..%g every %g, %s",
+            "%s: %s, t = 0..%g every %g, %s",
             FLOW_TITLES.get(name, name),
-            case.particles,
+            describe_particles(case.particles),
             case.horizon,
             case.dt,
             "quick size" if quick else "the paper's size",
@@ -413,10 +415,26 @@ def main(
     if figure is not None:
         from .figures import table1_figure
 
-        table1_figure({name: (case, result) for name, (case, result) in results.items()}, figure)
+        table1_figure(
+            {name: (case, result) for name, (case, result) in results.items()},
+            figure,
+            flow_titles=FLOW_TITLES,
+            truth_titles=TRUTH_TITLES,
+            units=FLOW_UNITS,
+        )
         written.append(f"wrote {figure}")
     sys.stdout.write(markdown(report, cases) + "\n".join(written) + "\n")
     return 0
+
+
+def describe_particles(spec: str) -> str:
+    """``uniform:1500`` -> ``1,500 particles (uniform)``; ``grid:60:25`` -> ``1,500 particles
+    (60 x 25 grid)``."""
+    kind, *sizes = spec.split(":")
+    if kind == "grid":
+        nx, ny = (int(v) for v in sizes)
+        return f"{nx * ny:,} particles ({nx} x {ny} grid)"
+    return f"{int(sizes[0]):,} particles ({kind})"
 
 
 def markdown(report: dict, cases: tuple[str, ...]) -> str:
