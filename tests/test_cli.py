@@ -8,13 +8,15 @@ from support.network import pick_free_udp_port, tcp_endpoint
 from support.processes import DEFAULT_TIMEOUT, REPO_ROOT, swarm_command
 
 
-def swarm(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+def swarm(
+    *args: str, env: dict[str, str] | None = None, timeout: float = DEFAULT_TIMEOUT
+) -> subprocess.CompletedProcess:
     return subprocess.run(
         swarm_command(*args),
         cwd=REPO_ROOT,
         capture_output=True,
         text=True,
-        timeout=DEFAULT_TIMEOUT,
+        timeout=timeout,
         env={**os.environ, **(env or {})},
     )
 
@@ -88,3 +90,20 @@ def test_every_help_writes_defaults_one_way():
             assert not re.search(r"\([\d.e-]+\) \(default:", text), each.prog
             stated += "(default: " in text
     assert stated > len(COMMANDS)
+
+
+def test_swarm_up_on_a_taken_port_says_which_port_to_use(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = tcp_endpoint(taken.getsockname()[1])
+        scenario = str(REPO_ROOT / "deploy" / "small.toml")
+        out = str(tmp_path / "s.json")
+        result = swarm("up", scenario, "--router", endpoint, "--out", out, timeout=60)
+    assert result.returncode == 1
+    assert f"{endpoint} is already in use" in result.stdout
+    assert "pick a free port, e.g. `--router tcp/127.0.0.1:" in result.stdout
+    assert "router: exited with code 1" in result.stdout  # the short summary names it
+    assert ".rs:" not in result.stdout + result.stderr
