@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -200,44 +201,44 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         log.error("cannot write: %s", exc)
         return 1
-    _log_summary(public, args)
+    sys.stdout.write("\n".join(summary_lines(public, args)) + "\n")
     return 0
 
 
-def _log_summary(result: dict[str, Any], args: argparse.Namespace) -> None:
-    """A few lines for people; everything else is in the JSON."""
+def summary_lines(result: dict[str, Any], args: argparse.Namespace) -> list[str]:
+    """A few lines for people (stdout); everything else is in the JSON."""
     timing = result["timing"]
-    log.info("%s: %s; %d warnings", result["data"], timing["how"], len(result["warnings"]))
+    lines = [f"{result['data']}: {timing['how']}; {len(result['warnings'])} warnings"]
     kinds = ", ".join(f"set {s['label']} {s['kind']} ({s['size']})" for s in result["sets"])
     w = result["window"]
-    log.info(
-        "%d pedestrians over %d steps of %g s (t = %g-%g s): %s",
-        result["pedestrians"], result["steps"], w["bin_seconds"], w["start_s"], w["end_s"], kinds,
-    )  # fmt: skip
-    log.info(
-        "groups together %s of %d (chance %s)",
-        _fmt(result["groups_together"]),
-        result["groups"]["considered"],
-        _fmt(result["groups_together_chance"]),
+    lines.append(
+        f"{result['pedestrians']} pedestrians over {result['steps']} steps of "
+        f"{w['bin_seconds']:g} s (t = {w['start_s']:g}-{w['end_s']:g} s): {kinds}"
+    )
+    lines.append(
+        f"groups together {_fmt(result['groups_together'])} of "
+        f"{result['groups']['considered']} (chance {_fmt(result['groups_together_chance'])})"
     )
     near = result.get("kinds_vs_destinations")
     if near is not None:
-        log.info(
-            "ending near a destination (within %.2g m): exit members %s (chance %s), waiting "
-            "members away %s (chance %s)",
-            near["near_m"], _fmt(near["exit"]["fraction"]), _fmt(near["exit"]["chance"]),
-            _fmt(near["waiting"]["fraction"]), _fmt(near["waiting"]["chance"]),
-        )  # fmt: skip
+        lines.append(
+            f"ending near a destination (within {near['near_m']:.2g} m): exit members "
+            f"{_fmt(near['exit']['fraction'])} (chance {_fmt(near['exit']['chance'])}), "
+            f"waiting members away {_fmt(near['waiting']['fraction'])} "
+            f"(chance {_fmt(near['waiting']['chance'])})"
+        )
     online = result.get("online")
     if online:
-        log.info(
-            "online: %d estimates, kinds present in %s; mean groups together %s (chance %s)",
-            online["estimates"],
-            online["estimates_with_kind"],
-            _fmt(online["mean_groups_together"]),
-            _fmt(online["mean_groups_together_chance"]),
+        present = ", ".join(f"{kind} {n}" for kind, n in online["estimates_with_kind"].items())
+        lines.append(
+            f"online: {online['estimates']} estimates, with each kind: {present}; mean groups "
+            f"together {_fmt(online['mean_groups_together'])} "
+            f"(chance {_fmt(online['mean_groups_together_chance'])})"
         )
-    log.info("wrote %s%s", args.out, "" if args.figure is None else f" and {args.figure}")
+    lines.append(f"wrote {args.out}")
+    if args.figure is not None:
+        lines.append(f"wrote {args.figure}")
+    return lines
 
 
 def _fmt(value: float | None) -> str:

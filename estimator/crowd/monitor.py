@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
+from tqdm import tqdm
 
 from estimator.checks import positive_number
 from estimator.crowd.binning import BinAccumulator
@@ -107,7 +108,9 @@ def online_estimates(sequence, settings: CrowdSettings) -> list[CrowdEstimate]:
     publish if it never fell behind)."""
     monitor = CrowdMonitor(settings, sequence.dt)
     out: list[CrowdEstimate] = []
-    for t, ids, positions in sequence.snapshots():
+    # A whole recording takes a while: progress on stderr (off when it is not a terminal).
+    steps = tqdm(sequence.snapshots(), desc="online estimate", unit="step", disable=None)
+    for t, ids, positions in steps:
         if monitor.add(t, ids, positions):
             estimate = monitor.estimate()
             if estimate is not None:

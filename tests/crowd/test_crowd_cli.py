@@ -47,7 +47,7 @@ def test_hotel_json_has_the_acceptance_fields(hotel_dir, tmp_path):
     assert figure.read_bytes().startswith(PNG)
 
 
-def test_any_folder_of_the_format_with_gaps_and_standing_people(tmp_path):
+def test_any_folder_of_the_format_with_gaps_and_standing_people(tmp_path, capsys):
     rows, streams = three_streams(per_stream=10)
     rows = [r for r in rows if not 151 <= r[0] <= 191]  # a hole in the frame numbers
     groups = [(1, 2), (101, 102), (201, 202)]
@@ -69,6 +69,13 @@ def test_any_folder_of_the_format_with_gaps_and_standing_people(tmp_path):
     assert online["estimates"] > 5 and online["window_bins"] == 10
     assert len(online["series"]) == online["estimates"]
     assert figure.read_bytes().startswith(PNG)
+    printed = capsys.readouterr().out.splitlines()  # a few lines for people, no reprs
+    assert printed[1].startswith(f"30 pedestrians over {result['steps']} steps of ")
+    assert printed[-3].startswith(
+        f"online: {online['estimates']} estimates, with each kind: entry "
+    )
+    assert printed[-2:] == [f"wrote {out}", f"wrote {figure}"]
+    assert len(printed) <= 8 and not any("{" in line for line in printed)
 
 
 def test_bad_folders_are_refused_with_a_clear_error(tmp_path, caplog):
