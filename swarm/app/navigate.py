@@ -250,7 +250,7 @@ def benchmark(settings: Settings) -> tuple[dict, dict]:
     truth = flows.SingleGyre()
     pairs = make_pairs(settings.pairs, rng, truth)
     models = []
-    for m in range(settings.models):
+    for m in tqdm(range(settings.models), desc="noisy models", disable=None, file=sys.stderr):
         noisy = truth.perturbed(
             rng, amplitude_sd=settings.amplitude_sd, centre_sd=settings.centre_sd
         )

@@ -57,6 +57,11 @@ def summarise(
         record_replayed_truth(recorder, scenario.replay)
     if scenario.runs_fusion:
         fusion_figure = sets_figure(figure, missions)
+        # A few silent seconds otherwise: the offline truth is computed from every step.
+        log.info(
+            "scoring the fusion's sets against the offline truth%s",
+            "" if figure is None else " and drawing the figures",
+        )
         summary["fusion"] = evaluate_fusion(
             scenario,
             recorder if recorder is not None else Recorder(),
