@@ -14,11 +14,17 @@ from contextlib import ExitStack
 
 from planner import ground, links
 from planner.mission_files import Mission, MissionFileError, read_mission, write_mission
+from swarm.wire.links import mavlink_url
 from swarm.wire.signing import SigningKey, SigningKeyError, load_key
 
 log = logging.getLogger(__name__)
 
 ZENOH_SCHEME = "zenoh:"
+
+
+def _url(text: str) -> str:
+    """A pymavlink URL (checked: a bad one is a usage error) or ``zenoh:BOAT_ID``."""
+    return text if text.startswith(ZENOH_SCHEME) else mavlink_url(text)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,19 +71,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     url_help = "pymavlink URL (udpin:127.0.0.1:14550, udpout:..., tcp:...) or zenoh:BOAT_ID"
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     upload = sub.add_parser("upload", parents=[common], help="send FILE's mission to the vehicle")
-    upload.add_argument("url", metavar="URL", help=url_help)
+    upload.add_argument("url", type=_url, metavar="URL", help=url_help)
     upload.add_argument("file", metavar="FILE", help="mission file (.plan or QGC WPL 110)")
     download = sub.add_parser(
         "download", parents=[common], help="save the vehicle's mission to FILE"
     )
-    download.add_argument("url", metavar="URL", help=url_help)
+    download.add_argument("url", type=_url, metavar="URL", help=url_help)
     download.add_argument("file", metavar="FILE", help="mission file (.plan or QGC WPL 110)")
     clear = sub.add_parser("clear", parents=[common], help="clear the vehicle's mission")
-    clear.add_argument("url", metavar="URL", help=url_help)
+    clear.add_argument("url", type=_url, metavar="URL", help=url_help)
     current = sub.add_parser(
         "set-current", parents=[common], help="make item SEQ the one the vehicle runs"
     )
-    current.add_argument("url", metavar="URL", help=url_help)
+    current.add_argument("url", type=_url, metavar="URL", help=url_help)
     current.add_argument("seq", type=int, metavar="SEQ", help="mission item index")
 
 

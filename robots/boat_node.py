@@ -32,7 +32,7 @@ from robots.flows import FLOW_NAMES, Flow, make_flow
 from robots.mavlink_vehicle import MavlinkVehicle, Outbound, VehicleConfig
 from robots.mission_runner import GeoOrigin
 from swarm.wire import keys
-from swarm.wire.links import Codec, connect
+from swarm.wire.links import Codec, connect, mavlink_url
 from swarm.wire.mavlink import Message, default_system_id, mavlink
 from swarm.wire.session import undeclare
 from swarm.wire.signing import load_key
@@ -197,6 +197,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mavlink",
         action="append",
         default=[],
+        type=mavlink_url,
         metavar="URL",
         help="pymavlink URL to serve, repeatable (udpout:127.0.0.1:14550, udpin:0.0.0.0:14551, "
         "tcp:HOST:PORT, a serial device)",

@@ -49,12 +49,15 @@ def test_a_missing_config_file_is_a_usage_error_for_every_zenoh_command(tmp_path
         assert ".rs:" not in result.stderr
 
 
-def test_a_bad_mavlink_url_lists_the_accepted_forms(tmp_path):
+def test_a_bad_mavlink_url_is_a_usage_error_listing_the_accepted_forms(tmp_path):
     result = swarm("mission", "download", "udpin:127.0.0.1:abc", str(tmp_path / "m.plan"))
-    assert result.returncode == 1
+    assert result.returncode == 2
     assert "bad MAVLink URL 'udpin:127.0.0.1:abc' (the port must be a number" in result.stderr
     assert "use udpin:HOST:PORT, udpout:HOST:PORT" in result.stderr
     assert "invalid literal" not in result.stderr
+    boat = swarm("boat", "--id", "1", "--mavlink", "udp:nohost")
+    assert boat.returncode == 2
+    assert "bad MAVLink URL 'udp:nohost' (expected HOST:PORT after the scheme)" in boat.stderr
     good = f"udpin:127.0.0.1:{pick_free_udp_port()}"
     assert "bad MAVLink URL" not in swarm("mission", "clear", good, "--wait", "0.2").stderr
 

@@ -7,6 +7,7 @@ what it receives (a ``swarm.wire.signing.Verifier`` does).
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -148,6 +149,15 @@ def _frame_length(buf: bytes, start: int) -> int | None:
     if len(buf) - start < 2:
         return None
     return 6 + buf[start + 1] + 2
+
+
+def mavlink_url(text: str) -> str:
+    """argparse ``type`` of a pymavlink URL: one of no accepted form is a usage error that
+    lists the forms."""
+    problem = errors.mavlink_url_problem(text)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(errors.mavlink_url_message(text, problem))
+    return text
 
 
 def connect(
