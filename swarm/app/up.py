@@ -46,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--figure",
         type=Path,
         metavar="FILE.png",
-        help="draw the fusion's final sets beside the offline truth",
+        help="the run's figure: the fusion's final sets beside the offline truth; with "
+        "boats, their tracks over the sets (and the sets beside the truth in FILE_sets.png)",
     )
     parser.add_argument(
         "--router",
