@@ -65,9 +65,9 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
         monitor = CrowdMonitor(settings, args.dt)
         conf = zenoh_config(args)
-    except (ValueError, ConfigError) as exc:
+    except (ValueError, ConfigError) as exc:  # bad flags: usage errors
         log.error("%s", exc)
-        return 1
+        return 2
     ok = True
     try:
         with StopSignal() as stop, open_session(conf) as session:

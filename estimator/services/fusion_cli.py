@@ -182,9 +182,9 @@ def run(args: argparse.Namespace) -> int:
             reference_patience=args.reference_patience,
         )
         conf = zenoh_config(args)
-    except (ValueError, ConfigError) as exc:  # KeyExprError is a ValueError
+    except (ValueError, ConfigError) as exc:  # KeyExprError is a ValueError: usage errors
         log.error("%s", exc)
-        return 1
+        return 2
     resume = None
     if args.checkpoint is not None and args.checkpoint.exists():
         try:

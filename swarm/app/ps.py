@@ -46,9 +46,12 @@ def run(args: argparse.Namespace) -> int:
         conf = zenoh_config(args)
         with open_session(conf) as session:
             processes = live_processes(session, timeout=args.timeout, role=args.role)
-    except (ConfigError, KeyExprError, SessionError) as exc:
+    except SessionError as exc:
         log.error("%s", exc)
         return 1
+    except (ConfigError, KeyExprError) as exc:  # what was asked for is wrong: usage
+        log.error("%s", exc)
+        return 2
     sys.stdout.write(format_table(processes))
     sys.stdout.flush()
     return 0

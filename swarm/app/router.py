@@ -117,9 +117,12 @@ def run(args: argparse.Namespace) -> int:
         config = zenoh_config(args)
         _log_security(config)
         return serve(config, args.id)
-    except (ConfigError, KeyExprError, SessionError) as exc:
+    except SessionError as exc:
         log.error("%s", exc)
         return 1
+    except (ConfigError, KeyExprError) as exc:  # what was asked for is wrong: usage
+        log.error("%s", exc)
+        return 2
 
 
 def _log_security(config: zenoh.Config) -> None:

@@ -636,5 +636,5 @@ def test_cli_refuses_bad_flags_before_opening_a_session(flags, message, caplog):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     with caplog.at_level(logging.ERROR, logger="estimator.services.fusion_cli"):
-        assert run(parser.parse_args(flags)) == 1
+        assert run(parser.parse_args(flags)) == 2  # a usage error
     assert message in caplog.text

@@ -306,7 +306,7 @@ def test_a_router_without_its_files_fails_with_a_clear_message(tmp_path, caplog)
         ["-l", f"tls/localhost:{pick_free_port()}", "--tls-ca", str(missing),
          "--tls-cert", str(missing), "--tls-key", str(missing)]
     )  # fmt: skip
-    assert router_mod.run(args) == 1
+    assert router_mod.run(args) == 2  # a usage error
     assert "no such file" in caplog.text and "swarm certs" in caplog.text
 
 
