@@ -492,11 +492,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    cases = tuple(args.case or FULL_CASES)
+    if args.truth == "stream_function_cells" and cases != ("bickley_jet",):
+        # Checked here, before minutes of work: a usage error, not a traceback.
+        log.error(
+            "--truth stream_function_cells exists for the Bickley jet only: add --case bickley_jet"
+        )
+        return 2
     return main(
         out=args.out,
         figure=args.figure,
         quick=args.quick,
-        cases=tuple(args.case or FULL_CASES),
+        cases=cases,
         progress=not args.no_progress,
         overrides={
             field_name: value

@@ -102,10 +102,11 @@ def test_truth_option_switches_the_main_table(tmp_path):
     assert report["double_gyre"] != report["truths"]["offline_final_lag"]["double_gyre"]
 
 
-def test_stream_function_cells_are_for_the_bickley_jet_only(tmp_path):
+def test_stream_function_cells_are_for_the_bickley_jet_only(tmp_path, caplog):
     argv = ["table1", "--quick", "--case", "double_gyre", "--out", str(tmp_path / "t.json")]
-    with pytest.raises(ValueError, match="Bickley jet only"):
-        main([*argv, "--no-progress", "--truth", "stream_function_cells"])
+    assert main([*argv, "--no-progress", "--truth", "stream_function_cells"]) == 2
+    assert "Bickley jet only: add --case bickley_jet" in caplog.text
+    assert not (tmp_path / "t.json").exists()
 
 
 def test_double_gyre_sets_are_found_even_at_quick_size(quick_run):
