@@ -5,7 +5,7 @@ after the subcommand, shell completion (argcomplete), the zenoh flags checked be
 command runs (a bad ``--cfg`` or ``-c`` file is a usage error), log lines without zenoh's
 Rust source paths, and the exit codes: 0 done, 1 a run-time failure, 2 a usage error. An
 error with a known fix (swarm.wire.errors.ActionableError) that a command does not catch
-becomes one line on stderr.
+becomes one line on stderr, and so does any other (exit 1; ``-v`` shows its traceback).
 """
 
 from __future__ import annotations
@@ -158,6 +158,15 @@ def main(argv: list[str] | None = None) -> int:
     except errors.ActionableError as exc:
         sys.stderr.write(f"swarm {top_args.command}: {exc}\n")
         return exc.exit_code
+    except Exception as exc:  # a bug or an unforeseen failure: one line, the trace with -v
+        if verbose:
+            raise
+        reason = errors.strip_rust(str(exc)) or "(no message)"
+        sys.stderr.write(
+            f"swarm {top_args.command}: failed: {type(exc).__name__}: {reason} "
+            "(-v shows the traceback)\n"
+        )
+        return 1
 
 
 if __name__ == "__main__":

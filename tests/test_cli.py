@@ -110,3 +110,26 @@ def test_swarm_up_on_a_taken_port_says_which_port_to_use(tmp_path):
     assert "pick a free port, e.g. `--router tcp/127.0.0.1:" in result.stdout
     assert "router: exited with code 1" in result.stdout  # the short summary names it
     assert ".rs:" not in result.stdout + result.stderr
+
+
+def test_an_unforeseen_error_is_one_line_and_the_traceback_comes_with_verbose(
+    tmp_path, monkeypatch, capsys
+):
+    import sys
+
+    import pytest
+
+    from swarm import cli
+
+    (tmp_path / "broken_command.py").write_text(
+        "def add_arguments(parser):\n    pass\n\n"
+        "def run(args):\n    raise KeyError('no such particle')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(cli.COMMANDS, "broken", ("broken_command", "fails"))
+    assert cli.main(["broken"]) == 1
+    err = capsys.readouterr().err
+    assert err == "swarm broken: failed: KeyError: 'no such particle' (-v shows the traceback)\n"
+    with pytest.raises(KeyError):
+        cli.main(["broken", "-v"])
+    sys.modules.pop("broken_command", None)
