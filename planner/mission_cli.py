@@ -14,11 +14,17 @@ from contextlib import ExitStack
 
 from planner import ground, links
 from planner.mission_files import Mission, MissionFileError, read_mission, write_mission
+from swarm.wire.links import mavlink_url
 from swarm.wire.signing import SigningKey, SigningKeyError, load_key
 
 log = logging.getLogger(__name__)
 
 ZENOH_SCHEME = "zenoh:"
+
+
+def _url(text: str) -> str:
+    """A pymavlink URL (checked: a bad one is a usage error) or ``zenoh:BOAT_ID``."""
+    return text if text.startswith(ZENOH_SCHEME) else mavlink_url(text)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=15.0,
         metavar="S",
-        help="seconds to wait for the vehicle's heartbeat (default 15)",
+        help="seconds to wait for the vehicle's heartbeat (default: 15)",
     )
     common.add_argument(
         "--timeout",
@@ -41,13 +47,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=ground.DEFAULT_TIMEOUT,
         metavar="S",
         help=f"seconds to wait for each answer before sending again "
-        f"(default {ground.DEFAULT_TIMEOUT})",
+        f"(default: {ground.DEFAULT_TIMEOUT})",
     )
     common.add_argument(
         "--retries",
         type=int,
         default=ground.DEFAULT_RETRIES,
-        help=f"re-sends before giving up (default {ground.DEFAULT_RETRIES})",
+        help=f"re-sends before giving up (default: {ground.DEFAULT_RETRIES})",
     )
     common.add_argument(
         "--signing-key",
@@ -59,25 +65,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--source-system",
         type=int,
         default=links.GCS_SYSTEM,
-        help=f"this ground station's system id (default {links.GCS_SYSTEM})",
+        help=f"this ground station's system id (default: {links.GCS_SYSTEM})",
     )
     add_zenoh_arguments(common)
     url_help = "pymavlink URL (udpin:127.0.0.1:14550, udpout:..., tcp:...) or zenoh:BOAT_ID"
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     upload = sub.add_parser("upload", parents=[common], help="send FILE's mission to the vehicle")
-    upload.add_argument("url", metavar="URL", help=url_help)
+    upload.add_argument("url", type=_url, metavar="URL", help=url_help)
     upload.add_argument("file", metavar="FILE", help="mission file (.plan or QGC WPL 110)")
     download = sub.add_parser(
         "download", parents=[common], help="save the vehicle's mission to FILE"
     )
-    download.add_argument("url", metavar="URL", help=url_help)
+    download.add_argument("url", type=_url, metavar="URL", help=url_help)
     download.add_argument("file", metavar="FILE", help="mission file (.plan or QGC WPL 110)")
     clear = sub.add_parser("clear", parents=[common], help="clear the vehicle's mission")
-    clear.add_argument("url", metavar="URL", help=url_help)
+    clear.add_argument("url", type=_url, metavar="URL", help=url_help)
     current = sub.add_parser(
         "set-current", parents=[common], help="make item SEQ the one the vehicle runs"
     )
-    current.add_argument("url", metavar="URL", help=url_help)
+    current.add_argument("url", type=_url, metavar="URL", help=url_help)
     current.add_argument("seq", type=int, metavar="SEQ", help="mission item index")
 
 

@@ -85,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scenario; without it, --names only adds certificates to a deployment)",
     )
     parser.add_argument(
-        "--days", type=int, default=DEFAULT_DAYS, help=f"validity (default {DEFAULT_DAYS})"
+        "--days", type=int, default=DEFAULT_DAYS, help=f"validity (default: {DEFAULT_DAYS})"
     )
     parser.add_argument(
         "--renew", action="store_true", help="issue every certificate again (the CA is kept)"

@@ -7,9 +7,11 @@ what it receives (a ``swarm.wire.signing.Verifier`` does).
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from swarm.wire import errors
 from swarm.wire.mavlink import Message, mavlink, mavutil
 from swarm.wire.signing import SigningKey, sign_outgoing
 
@@ -198,6 +200,15 @@ def _frame_length(buf: bytes, start: int) -> int | None:
     return 6 + buf[start + 1] + 2
 
 
+def mavlink_url(text: str) -> str:
+    """argparse ``type`` of a pymavlink URL: one of no accepted form is a usage error that
+    lists the forms."""
+    problem = errors.mavlink_url_problem(text)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(errors.mavlink_url_message(text, problem))
+    return text
+
+
 def connect(
     url: str,
     system: int,
@@ -210,8 +221,12 @@ def connect(
     device, ...) speaking MAVLink 2 as ``system``/``component``.
 
     With a ``signing_key`` it signs all it sends; what it receives is passed up whatever
-    its signature (check it with a ``swarm.wire.signing.Verifier``).
+    its signature (check it with a ``swarm.wire.signing.Verifier``). A URL of no accepted
+    form raises ValueError listing the forms (pymavlink's own is ``invalid literal for int()``).
     """
+    problem = errors.mavlink_url_problem(url)
+    if problem is not None:
+        raise ValueError(errors.mavlink_url_message(url, problem))
     connection = mavutil.mavlink_connection(
         url, source_system=system, source_component=component, autoreconnect=True, **kwargs
     )

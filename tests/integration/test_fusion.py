@@ -54,7 +54,7 @@ def gyre():
 def start_fusion(start_process, router, tmp_path, *args: str):
     stats = tmp_path / "fusion-stats.json"
     process = start_process(
-        swarm_command("fusion", "-e", router.endpoint, "--no-shm", "--stats", str(stats), *args),
+        swarm_command("fusion", "-e", router.endpoint, "--no-shm", "--out", str(stats), *args),
         ready="fusion ready",
         timeout=STARTUP_TIMEOUT,
         name="fusion",
@@ -438,4 +438,4 @@ def test_without_a_router_fusion_exits_1_at_once(free_port, caplog):
     started = time.monotonic()
     assert run(parser.parse_args(["-e", tcp_endpoint(free_port)])) == 1
     assert time.monotonic() - started < 5.0
-    assert "cannot open zenoh session" in caplog.text
+    assert "no zenoh router answers at" in caplog.text

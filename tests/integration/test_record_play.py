@@ -42,7 +42,7 @@ def recorded(tmp_path_factory) -> tuple[Path, dict]:
     out, summary = folder / "R.mcap", folder / "small.json"
     endpoint = tcp_endpoint(pick_free_port())
     argv = swarm_command("up", str(SMALL), "--router", endpoint, "--record", str(out))
-    up = RunningProcess([*argv, "--summary", str(summary)], name="swarm up --record")
+    up = RunningProcess([*argv, "--out", str(summary)], name="swarm up --record")
     assert up.wait(RUN_TIMEOUT) == 0, up.output[-4000:]
     return out, json.loads(summary.read_text())
 

@@ -342,7 +342,7 @@ def test_a_router_without_its_files_fails_with_a_clear_message(tmp_path, caplog)
         ["-l", f"tls/localhost:{pick_free_port()}", "--tls-ca", str(missing),
          "--tls-cert", str(missing), "--tls-key", str(missing)]
     )  # fmt: skip
-    assert router_mod.run(args) == 1
+    assert router_mod.run(args) == 2  # a usage error
     assert "no such file" in caplog.text and "swarm certs" in caplog.text
 
 
@@ -361,7 +361,7 @@ def test_secure_scenario_runs_normally(tmp_path):
     summary_file = tmp_path / "secure.json"
     endpoint = f"tls/localhost:{pick_free_port()}"
     launcher = RunningProcess(
-        swarm_command("up", str(scenario), "--router", endpoint, "--summary", str(summary_file)),
+        swarm_command("up", str(scenario), "--router", endpoint, "--out", str(summary_file)),
         name="swarm up secure",
     )
     code = launcher.wait(timeout=120.0)
