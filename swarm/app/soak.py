@@ -34,11 +34,21 @@ import numpy as np
 
 from swarm.app import bench_swarm as benchmark
 from swarm.app import scenario as scenario_mod
+from swarm.app.attacks import ATTACKS, Target, parse_attacks
 from swarm.app.bench_swarm_analysis import describe
 from swarm.app.children import Child, LineSink, Stop, kill_all, stop_group, wait_ready
 from swarm.app.run_summary import read_stats
 from swarm.app.scenario import ProcessPlan, Scenario
-from swarm.app.soak_analysis import DATA_TIMEOUT, Kill, PlannedKill, analyse, markdown
+from swarm.app.soak_analysis import (
+    ATTACK_SETTLE_S,
+    DATA_TIMEOUT,
+    AttackRun,
+    Kill,
+    PlannedAttack,
+    PlannedKill,
+    analyse,
+    markdown,
+)
 from swarm.app.soak_monitor import Heard
 from swarm.wire import jsonio, roles
 
@@ -48,6 +58,7 @@ VICTIM_ROLES = (*roles.source_roles(), "fusion")
 READY_TIMEOUT = 90.0
 STOP_GRACE = 20.0  # seconds between SIGINT and SIGTERM when the soak ends
 TAIL_S = 15.0  # no kill in the last seconds of world time: the run's end is measured clean
+RECOVERY_S = 10.0  # after a restart, no attack for this long: its window would hold the kill's
 
 
 @dataclass(frozen=True)
@@ -63,6 +74,7 @@ class SoakSettings:
     gliders: int | None = None
     quick: bool = False
     no_shm: bool = False  # every process with --no-shm (payloads over TCP, as between hosts)
+    attacks: tuple[str, ...] = ()  # swarm.app.attacks names, run in turn between the kills
 
     @classmethod
     def quick_run(cls, **overrides: Any) -> SoakSettings:
@@ -111,6 +123,31 @@ def kill_schedule(
         down = float(rng.uniform(*settings.down))
         out.append(PlannedKill(round(float(at), 3), victim, round(down, 3)))
         at += down + settings.kill_every * rng.uniform(0.5, 1.5)
+    return out
+
+
+def attack_schedule(
+    kills: Sequence[PlannedKill], attacks: Sequence[str], settings: SoakSettings
+) -> list[PlannedAttack]:
+    """The attacks of a run, in turn, in the time the kills leave free: each starts when
+    the last kill's victim has had RECOVERY_S to recover and ends (with its settle time)
+    before the next kill, and as much quiet time as its own window follows it, so the
+    run's quiet latency is measured between them."""
+    if not attacks:
+        return []
+    end = settings.seconds - min(TAIL_S, 0.2 * settings.seconds)
+    busy = [(k.at, k.at + k.down + RECOVERY_S) for k in kills] + [(end, end)]
+    out: list[PlannedAttack] = []
+    at = settings.warmup
+    for kill_at, free_again in busy:
+        while True:
+            name = attacks[len(out) % len(attacks)]
+            window = ATTACKS[name].seconds + ATTACK_SETTLE_S
+            if at + window > kill_at:
+                break
+            out.append(PlannedAttack(math.ceil(at * 1000.0) / 1000.0, name))  # never early
+            at += 2 * window
+        at = max(at, free_again)
     return out
 
 
@@ -187,7 +224,13 @@ class Soak:
             for p in plans
             if p.role in roles.source_roles() and p.presence is not None
         }
-        self.schedule = kill_schedule(self.victims, settings, np.random.default_rng(settings.seed))
+        rng = np.random.default_rng(settings.seed)
+        self.schedule = kill_schedule(self.victims, settings, rng)
+        self.attack_plan = attack_schedule(self.schedule, settings.attacks, settings)
+        self._attack_rng = rng.spawn(1)[0]
+        self.attack_runs: list[AttackRun] = []
+        self._attacking: threading.Thread | None = None
+        self._attack_stop = threading.Event()
         self.tap = LogTap(log_stream)
         self.sink = LineSink(self.tap, max(len(n) for n in self.plans))
         self.children: dict[str, Child] = {}
@@ -235,6 +278,7 @@ class Soak:
         t0 = None
         heard = None
         context = None
+        attack_context = None
         try:
             for name in order:
                 self._start(name)
@@ -242,6 +286,9 @@ class Soak:
             context = open_session(monitor_config(self.scenario))
             session = context.__enter__()
             heard = Heard(session)
+            if self.attack_plan:  # the attacker is a client of its own
+                attack_context = open_session(monitor_config(self.scenario))
+                self._target = self._attack_target(attack_context.__enter__(), heard)
             for name in services:
                 self._start(name)
             self._wait_ready(services, stop)
@@ -254,6 +301,11 @@ class Soak:
             ended_by = f"failed: {exc}"
             log.error("%s", ended_by)
         finally:
+            self._attack_stop.set()
+            if self._attacking is not None:
+                self._attacking.join(30.0)
+            if attack_context is not None:
+                attack_context.__exit__(None, None, None)
             stop_group([c for c in self.children.values() if c.plan.role != "router"], STOP_GRACE)
             if heard is not None:
                 heard.close()
@@ -284,13 +336,14 @@ class Soak:
                 kills=self.kills,
                 unexpected=self.unexpected,
                 samples=self.samples,
-                truth_times=[t for _, t in heard.truth] if heard is not None else [],
+                truth=list(heard.truth) if heard is not None else [],
                 sets=list(heard.sets) if heard is not None else [],
                 monitor_rejected=heard.rejected if heard is not None else None,
                 t0=t0,
                 stats=stats,
                 replays=len(self.tap.lines(r"history replayed")),
                 resumes=len(self.tap.lines(r"resuming from checkpoint")),
+                attacks=self.attack_runs,
             )
         )
         return results
@@ -300,6 +353,7 @@ class Soak:
 
         s = self.settings
         pending = list(self.schedule)
+        attacks = list(self.attack_plan)
         down: dict[str, Kill] = {}  # killed, waiting for their restart
         restarting: list[Kill] = []  # restarted, waiting for ready / data
         deadline = t0 + s.seconds * 1.5 + 120.0
@@ -320,6 +374,8 @@ class Soak:
                     planned = pending.pop(0)
                     if planned.victim not in down:
                         down[planned.victim] = self._kill(planned, heard, now)
+                if attacks and now - t0 >= attacks[0].at and not self._attack_running():
+                    self._attack(attacks.pop(0), heard)
                 for name, kill in list(down.items()):
                     if now >= (kill.killed_at or now) + kill.planned.down:
                         del down[name]
@@ -360,6 +416,42 @@ class Soak:
         kill_all([child], wait=10.0)
         self.kills.append(kill)
         return kill
+
+    def _attack_target(self, session: Any, heard: Heard) -> Target:
+        fusion = next(n for n, p in self.plans.items() if p.role == "fusion")
+
+        def fusion_pid() -> int | None:
+            child = self.children.get(fusion)
+            return child.pid if child is not None and child.poll() is None else None
+
+        return Target(
+            session=session,
+            world_t=heard.world_t,
+            observers={o.id: o.fov for o in self.scenario.observers},
+            fusion_pid=fusion_pid,
+            rng=self._attack_rng,
+        )
+
+    def _attack_running(self) -> bool:
+        return self._attacking is not None and self._attacking.is_alive()
+
+    def _attack(self, planned: PlannedAttack, heard: Heard) -> None:
+        """Run one attack in a thread of its own (it lasts seconds; the loop goes on)."""
+        kind = ATTACKS[planned.name]
+        record = AttackRun(planned, kind.bar, time.monotonic(), heard.world_t())
+        self.attack_runs.append(record)
+        log.info("soak: attack %s (%s)", planned.name, kind.summary)
+
+        def attack() -> None:
+            try:
+                record.result = kind.run(self._target, self._attack_stop)
+            except Exception as exc:  # an attack that fails is a row of the results
+                record.error = f"{type(exc).__name__}: {exc}"
+                log.error("soak: attack %s failed: %s", planned.name, record.error)
+            record.ended_at, record.world_end = time.monotonic(), heard.world_t()
+
+        self._attacking = threading.Thread(target=attack, name=f"attack {planned.name}")
+        self._attacking.start()
 
     def _follow(self, kill: Kill, heard: Heard, now: float) -> None:
         child = self.children[kill.planned.victim]
@@ -428,12 +520,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="every process with --no-shm: no shared-memory transport between them",
     )
     parser.add_argument(
+        "--attacks",
+        default="none",
+        metavar="NAMES",
+        help="attacks run in turn between the kills: all, none (default) or a comma-separated "
+        f"list of {', '.join(ATTACKS)} (docs/benchmarks.md)",
+    )
+    parser.add_argument(
         "--log", type=Path, help="the processes' output (default: next to --out, .log)"
     )
 
 
 def settings_from_args(args: argparse.Namespace) -> SoakSettings:
-    overrides: dict[str, Any] = {"seed": args.seed, "no_shm": args.no_shm}
+    overrides: dict[str, Any] = {
+        "seed": args.seed,
+        "no_shm": args.no_shm,
+        "attacks": parse_attacks(args.attacks),
+    }
     if args.minutes is not None:
         overrides["minutes"] = args.minutes
     if args.kill_every is not None:
@@ -455,17 +558,21 @@ def run(args: argparse.Namespace) -> int:
     with open(log_path, "w", encoding="utf-8") as log_stream, StopSignal() as stop:
         soak = Soak(base, settings, log_stream)
         log.info(
-            "soak: %g min, %d kills planned (%s), processes' output in %s",
+            "soak: %g min, %d kills planned (%s), %d attacks, processes' output in %s",
             settings.minutes,
             len(soak.schedule),
             ", ".join(sorted({k.victim.split("/")[0] for k in soak.schedule})) or "none",
+            len(soak.attack_plan),
             log_path,
         )
         results = soak.run(stop)
     jsonio.write_json(args.out, results)
     sys.stdout.write(markdown(results) + "\n")
     sys.stdout.flush()
-    k = results["kills"]
-    ok = results["ended_by"] == "done" and k["survived"] == k["done"]
-    log.info("wrote %s: %d of %d kills survived", args.out, k["survived"], k["done"])
+    k, a = results["kills"], results["attacks"]
+    ok = results["ended_by"] == "done" and k["survived"] == k["done"] and a["met"] == a["done"]
+    log.info(
+        "wrote %s: %d of %d kills survived, %d of %d attacks held",
+        args.out, k["survived"], k["done"], a["met"], a["done"],
+    )  # fmt: skip
     return 0 if ok else 1

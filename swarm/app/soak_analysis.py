@@ -18,6 +18,9 @@ import numpy as np
 from swarm.app.bench_swarm_analysis import fmt, process_order, slope_per_min
 
 DATA_TIMEOUT = 60.0  # seconds after a restart for the victim's data to flow again
+ATTACK_SETTLE_S = 5.0  # world seconds after an attack's end that still count as its window
+KEPT_BAR = 0.95  # an attack's window keeps at least this fraction of its updates
+LATENCY_BAR = 2.0  # ... and, for floods, p95 latency under this multiple of the quiet p95
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,29 @@ class Kill:
             "data_again_s": rel(self.data_at, self.restarted_at),
             "pids": [self.pid_killed, self.pid_restarted],
         }
+
+
+@dataclass(frozen=True)
+class PlannedAttack:
+    """One attack of the schedule (swarm.app.attacks)."""
+
+    at: float  # seconds after the world's start
+    name: str
+
+
+@dataclass
+class AttackRun:
+    """One attack as it happened: monotonic times, the world times heard at its start and
+    end, and what the attack reported (or the error it raised)."""
+
+    planned: PlannedAttack
+    bar: str
+    started_at: float
+    world_start: float | None
+    ended_at: float | None = None
+    world_end: float | None = None
+    result: dict[str, Any] | None = None
+    error: str | None = None
 
 
 # --------------------------------------------------------------------------------------
@@ -115,17 +141,20 @@ def analyse(
     kills: Sequence[Kill],
     unexpected: Sequence[Mapping[str, Any]],
     samples: Sequence[tuple[float, Mapping[str, float]]],
-    truth_times: Sequence[float],
+    truth: Sequence[tuple[float, float]],
     sets: Sequence[tuple[float, float, tuple[str, ...]]],
     monitor_rejected: int | None,
     t0: float | None,
     stats: Mapping[str, Any] | None,
     replays: int,
     resumes: int,
+    attacks: Sequence[AttackRun] = (),
 ) -> dict[str, Any]:
-    """The soak's figures. ``sets``: (received, world t, sources) of every CoherentSets
-    heard; ``sources``: the names of the scenario's sensors (a set lacking one is partial).
+    """The soak's figures. ``truth``: (received, world t) of every world truth heard;
+    ``sets``: (received, world t, sources) of every CoherentSets heard; ``sources``: the
+    names of the scenario's sensors (a set lacking one is partial).
     """
+    truth_times = [t for _, t in truth]
     lost = updates_lost(truth_times, [t for _, t, _ in sets], dt)
     base = t0 if t0 is not None else 0.0
     kill_rows = [k.to_dict(base) for k in kills]
@@ -138,7 +167,9 @@ def analyse(
         )
         row["updates_lost_in_window"] = _lost_between(lost["gaps"], kill.world_t, kill_every, dt)
     partial = sum(1 for _, _, src in sets if not sources <= set(src))
+    latency = sets_latency(truth, sets, dt)
     return {
+        "attacks": attack_outcomes(attacks, lost["gaps"], latency, kills, kill_every, dt, base),
         "kills": {
             "planned": planned,
             "done": len(kills),
@@ -156,6 +187,84 @@ def analyse(
         "memory_mb": memory_over_time(samples, warmup),
         "monitor_rejected": monitor_rejected,
         "fusion_stats_at_exit": stats,
+    }
+
+
+def sets_latency(
+    truth: Sequence[tuple[float, float]],
+    sets: Sequence[tuple[float, float, tuple[str, ...]]],
+    dt: float,
+) -> list[tuple[float, float]]:
+    """(world t, seconds from the world's truth to the sets of that step) of every sets
+    message whose step's truth was heard: the whole pipeline's latency, sensors to fusion."""
+    heard_at: dict[int, float] = {}
+    for at, t in truth:
+        heard_at.setdefault(round(t / dt), at)
+    out = []
+    for at, t, _ in sets:
+        truth_at = heard_at.get(round(t / dt))
+        if truth_at is not None:
+            out.append((t, at - truth_at))
+    return out
+
+
+def _p95(values: Sequence[float]) -> float | None:
+    return round(float(np.percentile(values, 95)), 4) if len(values) else None
+
+
+def attack_outcomes(
+    attacks: Sequence[AttackRun],
+    gaps: Sequence[Sequence[float]],
+    latency: Sequence[tuple[float, float]],
+    kills: Sequence[Kill],
+    kill_every: float,
+    dt: float,
+    t0: float,
+) -> dict[str, Any]:
+    """Each attack's window (world time from its start to ATTACK_SETTLE_S after its end):
+    updates kept, p95 latency beside the quiet p95 (sets outside every attack's and
+    kill's window), and whether the window met its bar."""
+    windows = [
+        (a.world_start, (a.world_end or a.world_start) + ATTACK_SETTLE_S)
+        for a in attacks
+        if a.world_start is not None
+    ]
+    windows += [(k.world_t, k.world_t + kill_every) for k in kills if k.world_t is not None]
+    quiet = [s for t, s in latency if not any(lo <= t <= hi for lo, hi in windows)]
+    quiet_p95 = _p95(quiet)
+    rows = []
+    for a in attacks:
+        row: dict[str, Any] = {
+            "attack": a.planned.name,
+            "bar": a.bar,
+            "at_s": round(a.started_at - t0, 3),
+            "world_t": a.world_start,
+            "result": a.result,
+            "error": a.error,
+        }
+        if a.world_start is not None and a.error is None:
+            start, end = a.world_start, (a.world_end or a.world_start) + ATTACK_SETTLE_S
+            steps = round((end - start) / dt) + 1
+            lost = _lost_between(gaps, start, end - start, dt)
+            p95 = _p95([s for t, s in latency if start <= t <= end])
+            kept = 1.0 - lost / steps
+            met = {
+                "none lost": lost == 0,
+                "kept": kept >= KEPT_BAR,
+                "latency": kept >= KEPT_BAR
+                and p95 is not None
+                and quiet_p95 is not None
+                and p95 <= LATENCY_BAR * quiet_p95,
+            }[a.bar]
+            row.update(steps=steps, lost=lost, kept=round(kept, 4), p95_latency_s=p95, met=met)
+        else:
+            row["met"] = False
+        rows.append(row)
+    return {
+        "done": len(rows),
+        "met": sum(1 for r in rows if r["met"]),
+        "quiet_p95_latency_s": quiet_p95,
+        "list": rows,
     }
 
 
@@ -222,6 +331,9 @@ def markdown(results: Mapping[str, Any]) -> str:
         f"| updates lost (no sets for that step) | {lost['lost']} ({_pct(lost['fraction'])}) |",
         f"| sets missing a source (partial) | {results['sets_missing_a_source']} |",
         "",
+    ]
+    lines += _attack_lines(results.get("attacks"))
+    lines += [
         "| process | RSS start (MiB) | end | max | slope (MiB/min) |",
         "|---|---:|---:|---:|---:|",
     ]
@@ -231,6 +343,25 @@ def markdown(results: Mapping[str, Any]) -> str:
             f"| {fmt(m['slope_mb_per_min'], '.2f')} |"
         )
     return "\n".join(lines)
+
+
+def _attack_lines(attacks: Mapping[str, Any] | None) -> list[str]:
+    """One row per attack: its window's updates kept and p95 latency, and its bar."""
+    if not attacks or not attacks["list"]:
+        return []
+    lines = [
+        f"| attack (quiet p95 latency {fmt(attacks['quiet_p95_latency_s'], '.3f')} s) "
+        "| world t | updates kept | p95 latency (s) | bar | held |",
+        "|---|---:|---:|---:|---|---|",
+    ]
+    for row in attacks["list"]:
+        kept = "-" if "kept" not in row else f"{row['steps'] - row['lost']} / {row['steps']}"
+        lines.append(
+            f"| {row['attack']} | {fmt(row['world_t'], '.1f')} | {kept} "
+            f"| {fmt(row.get('p95_latency_s'), '.3f')} | {row['bar']} "
+            f"| {'yes' if row['met'] else 'NO' + (': ' + row['error'] if row['error'] else '')} |"
+        )
+    return [*lines, ""]
 
 
 def _med(values: Sequence[float]) -> str:

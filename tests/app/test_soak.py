@@ -7,9 +7,17 @@ import argparse
 import numpy as np
 import pytest
 
-from swarm.app import bench, soak
-from swarm.app.soak import SoakSettings, kill_schedule
-from swarm.app.soak_analysis import memory_over_time, updates_lost
+from swarm.app import bench, soak, soak_analysis
+from swarm.app.attacks import ATTACKS, parse_attacks
+from swarm.app.soak import SoakSettings, attack_schedule, kill_schedule
+from swarm.app.soak_analysis import (
+    ATTACK_SETTLE_S,
+    AttackRun,
+    PlannedAttack,
+    analyse,
+    memory_over_time,
+    updates_lost,
+)
 
 VICTIMS = ["fusion", "observer/sw", "observer/se", "glider/g1"]
 
@@ -64,3 +72,59 @@ def test_registered_as_a_bench_target_with_its_options():
     with pytest.raises(ValueError):
         SoakSettings(minutes=0)
     assert isinstance(parser, argparse.ArgumentParser)
+
+
+def test_attacks_fill_the_time_the_kills_leave_free_in_turn():
+    settings = SoakSettings(minutes=10, kill_every=40.0, warmup=15.0, attacks=tuple(ATTACKS))
+    kills = kill_schedule(VICTIMS, settings, np.random.default_rng(4))
+    plan = attack_schedule(kills, settings.attacks, settings)
+    assert [a.name for a in plan[: len(ATTACKS)]] == list(ATTACKS)  # each in turn
+    assert plan[0].at == 15.0
+    for attack in plan:
+        window = ATTACKS[attack.name].seconds + ATTACK_SETTLE_S
+        for kill in kills:  # clear of every kill and its recovery
+            assert (
+                attack.at + window <= kill.at or attack.at >= kill.at + kill.down + soak.RECOVERY_S
+            )
+        assert attack.at + window <= 600.0 - soak.TAIL_S
+    assert attack_schedule(kills, (), settings) == []
+
+
+def test_parse_attacks_names_the_unknown_one():
+    assert parse_attacks("all") == tuple(ATTACKS)
+    assert parse_attacks("none") == ()
+    assert parse_attacks("stall_fusion, query_flood") == ("stall_fusion", "query_flood")
+    with pytest.raises(ValueError, match="unknown attack nuke"):
+        parse_attacks("stall_fusion,nuke")
+
+
+def _runs(*rows):
+    return [
+        AttackRun(PlannedAttack(at, name), ATTACKS[name].bar, 100.0 + at, at, 100.0 + at, at)
+        for at, name in rows
+    ]
+
+
+def test_attack_windows_are_judged_by_their_bar():
+    dt = 0.1
+    truth = [(100.0 + k * dt, k * dt) for k in range(600)]  # heard at 100 + t
+    delay = {k: 0.05 for k in range(600)}
+    delay.update({k: 0.5 for k in range(100, 150)})  # a flood at t=10 slows the sets 10x
+    lost = set(range(305, 310))  # five steps lost after the stall at t=30
+    sets = [(100.0 + k * dt + delay[k], k * dt, ()) for k in range(600) if k not in lost]
+    runs = _runs((10.0, "garbage_flood"), (20.0, "future_times"), (30.0, "stall_fusion"))
+    out = analyse(
+        kill_every=20.0, warmup=0.0, dt=dt, sources=set(), planned=0, kills=[],
+        unexpected=[], samples=[], truth=truth, sets=sets, monitor_rejected=0, t0=100.0,
+        stats=None, replays=0, resumes=0, attacks=runs,
+    )["attacks"]  # fmt: skip
+    assert out["quiet_p95_latency_s"] == pytest.approx(0.05, abs=1e-6)
+    flood, future, stall = out["list"]
+    assert flood["steps"] == 51 and flood["lost"] == 0 and not flood["met"]  # 10x latency
+    assert flood["p95_latency_s"] == pytest.approx(0.5, abs=1e-6)
+    assert future["met"] and future["lost"] == 0
+    assert stall["lost"] == 5 and not stall["met"]  # "none lost" is strict
+    assert out["done"] == 3 and out["met"] == 1
+    # The table shows every row and says which did not hold.
+    text = "\n".join(soak_analysis._attack_lines(out))
+    assert text.count("| NO") == 2 and "garbage_flood" in text and "0.050" in text
