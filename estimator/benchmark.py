@@ -41,12 +41,24 @@ MIB = 2**20
 DEFAULTS = OnlineCoherentSets().get_params()
 
 # Targets: name -> (bound, comparison). Memory is the absolute peak of the process.
+# "scale" is the paper's size (20,000 particles), "large" five times it.
 TARGETS = {
-    "scale_update_ms_median": (50.0, "<="),
+    "scale_update_ms_median": (20.0, "<="),
+    "scale_update_ms_p95": (30.0, "<="),
+    "scale_floor_ratio": (1.0, "<="),
     "scale_peak_mb": (1.5 * 1024, "<="),
+    "scale_ari_vs_today_min": (0.999, ">="),
+    "scale_ari_vs_today_final": (0.999, ">="),
+    "large_update_ms_median": (100.0, "<="),
+    "large_peak_mb": (2 * 1024, "<="),
+    "large_eig_err_vs_today": (1e-3, "<="),
     "nystrom_ari_vs_exact": (0.98, ">="),
     "nystrom_eig_err_vs_exact": (1e-3, "<="),
 }
+# "Today's solver": the arithmetic and clustering before single-precision blocks and the
+# fresh-run margin (precision "double", every fresh k-means run refined): the reference the
+# fast update's labels are held to.
+TODAY = {"precision": "double", "fresh_margin": 0.0}
 
 
 @dataclass(frozen=True)
@@ -59,6 +71,7 @@ class Settings:
     timing_updates: int = 10
     timing_dt: float = 0.1
     scale_n: int = 20_000
+    large_n: int | None = 100_000  # None: no large run
     scale_snapshots: int = 201
     scale_dt: float = 0.1
     sigma: float = 0.75
@@ -70,7 +83,13 @@ class Settings:
     @classmethod
     def quick(cls, **overrides) -> Settings:
         return cls(
-            **{"comparison_sizes": (300, 600), "scale_n": 2000, "scale_snapshots": 21, **overrides}
+            **{
+                "comparison_sizes": (300, 600),
+                "scale_n": 2000,
+                "large_n": 5000,
+                "scale_snapshots": 21,
+                **overrides,
+            }
         )
 
 
@@ -232,23 +251,51 @@ def measure_deeptime(
     }
 
 
-def measure_scale(trajectory: np.ndarray, params: dict) -> dict:
-    """Child: the default solver over a whole run, timing every update."""
+def floor_block(snapshot: np.ndarray, n_features: int, sigma: float) -> float:
+    """Seconds of the bare numpy work an update cannot avoid: the (n, m) float64 Gaussian
+    block of the snapshot against m of its particles, and its (m, m) product K^T K."""
+    start = time.perf_counter()
+    landmarks = snapshot[:n_features]
+    sq = (snapshot * snapshot).sum(axis=1)[:, None] + (landmarks * landmarks).sum(axis=1)[None]
+    sq -= 2.0 * snapshot @ landmarks.T
+    block = np.exp(sq * (-0.5 / sigma**2))
+    block.T @ block
+    return time.perf_counter() - start
+
+
+def measure_scale(trajectory: np.ndarray, params: dict, today: bool = False) -> dict:
+    """Child: one solver over a whole run, timing every update and, right after it on the
+    same snapshot (so under the same load), the floor; labels and rho^2 after each update.
+    ``today``: the reference arithmetic and clustering (``TODAY``)."""
+    from . import clustering
+
+    if today:
+        params = {**params, "precision": TODAY["precision"]}
+        clustering.FRESH_MARGIN = TODAY["fresh_margin"]  # this child process only
     memory = memory_start()
     estimator = OnlineCoherentSets(**params)
     begin = time.perf_counter()
     estimator.partial_fit(trajectory[0])
     reference_s = time.perf_counter() - begin
-    update_s = []
-    for snapshot in tqdm(trajectory[1:], desc=f"scale n={trajectory.shape[1]}", disable=None):
+    update_s, floor_s, labels, eigenvalues = [], [], [], []
+    label_type = np.int8 if params["n_sets"] <= 127 else np.int16
+    desc = f"{'today' if today else 'scale'} n={trajectory.shape[1]:,}"
+    for snapshot in tqdm(trajectory[1:], desc=desc, disable=None):
         start = time.perf_counter()
         estimator.partial_fit(snapshot)
         update_s.append(time.perf_counter() - start)
+        with threadpool_limits(params["blas_threads"], user_api="blas"):
+            floor_s.append(floor_block(snapshot, params["n_features"], params["sigma"]))
+        labels.append(estimator.labels_.astype(label_type))
+        eigenvalues.append(estimator.eigenvalues_.copy())
     total_s = time.perf_counter() - begin
     return {
         "reference_s": reference_s,
         "update_s": update_s,
+        "floor_s": floor_s,
         "total_s": total_s,
+        "labels": np.stack(labels),
+        "eigenvalues": np.stack(eigenvalues),
         "memory": memory_end(memory),
     }
 
@@ -388,22 +435,39 @@ def compare_at(n: int, settings: Settings, with_deeptime: bool) -> list[dict]:
     return rows
 
 
-def scale_run(settings: Settings) -> dict:
+def scale_run(settings: Settings, n: int) -> dict:
+    """The default solver over a whole run of n particles, beside the floor and beside
+    today's solver (``TODAY``) on the same snapshots."""
     times = settings.scale_dt * np.arange(settings.scale_snapshots)
-    log.info("scale: advecting %d particles to t = %g", settings.scale_n, times[-1])
-    trajectory = particle_trajectory(settings.scale_n, times, settings.seed)
-    log.info("scale: %d updates of the default solver", len(times) - 1)
-    measured = run_isolated(measure_scale, trajectory, estimator_params(settings, "nystrom"))
+    log.info("scale: advecting %d particles to t = %g", n, times[-1])
+    trajectory = particle_trajectory(n, times, settings.seed)
+    params = estimator_params(settings, "nystrom")
+    log.info("scale: %d updates of the default solver, then of today's", len(times) - 1)
+    measured = run_isolated(measure_scale, trajectory, params)
+    today = run_isolated(measure_scale, trajectory, params, True)
     updates = np.asarray(measured["update_s"]) * 1e3
+    floor = np.asarray(measured["floor_s"]) * 1e3
+    aris = [
+        float(adjusted_rand_score(a, b))
+        for a, b in zip(measured["labels"], today["labels"], strict=True)
+    ]
     return {
-        "n": settings.scale_n,
+        "n": n,
         "solver": DEFAULTS["solver"],
+        "precision": DEFAULTS["precision"],
         "snapshots": settings.scale_snapshots,
         "updates": len(updates),
         "t_end": float(times[-1]),
         "update_ms_median": float(np.median(updates)),
         "update_ms_p95": float(np.percentile(updates, 95)),
         "update_ms_max": float(updates.max()),
+        "floor_ms_median": float(np.median(floor)),
+        "floor_ratio": float(np.median(updates) / np.median(floor)),
+        "today_update_ms_median": float(np.median(today["update_s"]) * 1e3),
+        "ari_vs_today_min": min(aris),
+        "ari_vs_today_mean": float(np.mean(aris)),
+        "ari_vs_today_final": aris[-1],
+        "eig_err_vs_today": float(np.abs(measured["eigenvalues"] - today["eigenvalues"]).max()),
         "reference_ms": measured["reference_s"] * 1e3,
         "total_s": measured["total_s"],
         "peak_mb": measured["memory"]["peak_mb"],
@@ -413,22 +477,38 @@ def scale_run(settings: Settings) -> dict:
     }
 
 
-def evaluate_targets(comparison: list[dict], scale: dict) -> dict:
+def evaluate_targets(comparison: list[dict], scale: dict, large: dict | None) -> dict:
     nystrom = [row for row in comparison if row["solver"] == "nystrom"]
     measured = {
         "scale_update_ms_median": scale["update_ms_median"],
+        "scale_update_ms_p95": scale["update_ms_p95"],
+        "scale_floor_ratio": scale["floor_ratio"],
         "scale_peak_mb": scale["peak_abs_mb"],
+        "scale_ari_vs_today_min": scale["ari_vs_today_min"],
+        "scale_ari_vs_today_final": scale["ari_vs_today_final"],
         "nystrom_ari_vs_exact": min(row["ari_vs_exact"] for row in nystrom),
         "nystrom_eig_err_vs_exact": max(row["eig_err_vs_exact"] for row in nystrom),
     }
+    if large is not None:
+        measured["large_update_ms_median"] = large["update_ms_median"]
+        measured["large_peak_mb"] = large["peak_abs_mb"]
+        measured["large_eig_err_vs_today"] = large["eig_err_vs_today"]
     out = {}
     for name, (bound, op) in TARGETS.items():
+        if name not in measured:
+            continue
         value = measured[name]
         met = value <= bound if op == "<=" else value >= bound
         out[name] = {"target": bound, "op": op, "measured": value, "met": bool(met)}
-    out["scale_update_ms_median"]["n"] = scale["n"]
-    out["scale_peak_mb"]["n"] = scale["n"]
+        out[name]["n"] = (large if name.startswith("large") else scale)["n"]
     out["scale_peak_mb"]["note"] = "absolute peak RSS of the process, MiB (1.5 GiB)"
+    out["scale_floor_ratio"]["note"] = (
+        "median update / median floor (the bare float64 n x m Gaussian block and its "
+        "m x m product K^T K, timed right after each update on the same snapshot)"
+    )
+    out["scale_ari_vs_today_min"]["note"] = (
+        "worst snapshot; compare the sets' own change between consecutive snapshots"
+    )
     out["nystrom_ari_vs_exact"]["note"] = "worst (min) over the comparison sizes"
     out["nystrom_eig_err_vs_exact"]["note"] = "worst (max) over the comparison sizes, top 3"
     return out
@@ -489,14 +569,16 @@ def run_benchmark(settings: Settings) -> dict:
     comparison = []
     for n in tqdm(settings.comparison_sizes, desc="comparison", disable=None):
         comparison += compare_at(n, settings, deeptime is not None)
-    scale = scale_run(settings)
+    scale = scale_run(settings, settings.scale_n)
+    large = None if settings.large_n is None else scale_run(settings, settings.large_n)
     machine["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     return {
         "machine": machine,
         "deeptime": deeptime if deeptime is not None else "not installed",
         "comparison": comparison,
         "scale": scale,
-        "targets": evaluate_targets(comparison, scale),
+        "large": large,
+        "targets": evaluate_targets(comparison, scale, large),
         "settings": {
             **asdict(settings),
             "flow": "double gyre (robots.flows.DoubleGyre defaults)",
@@ -510,6 +592,7 @@ def run_benchmark(settings: Settings) -> dict:
                     "n_init",
                     "blas_threads",
                     "solver",
+                    "precision",
                 )
             },
             "comparison_snapshot_times": comparison_times(settings).tolist(),
@@ -563,15 +646,25 @@ def markdown(results: dict) -> str:
         )
     if results["deeptime"] == "not installed":
         lines.append("\ndeeptime: not installed (its comparison was skipped)")
-    s = results["scale"]
     lines += [
         "",
-        "| n | snapshots | update median (ms) | p95 (ms) | max (ms) | total (s) "
-        "| peak MiB (over baseline) | peak MiB (abs) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
-        f"| {s['n']:,} | {s['snapshots']} | {s['update_ms_median']:.1f} "
-        f"| {s['update_ms_p95']:.1f} | {s['update_ms_max']:.1f} | {s['total_s']:.1f} "
-        f"| {s['peak_mb']:,.0f} | {s['peak_abs_mb']:,.0f} |",
+        "| n | snapshots | update median (ms) | p95 (ms) | max (ms) | floor median (ms) "
+        "| update / floor | today's median (ms) | ARI vs today min / mean / final "
+        "| max abs err rho^2 vs today | peak MiB (abs) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
+    ]
+    for s in (results["scale"], results.get("large")):
+        if s is None:
+            continue
+        lines.append(
+            f"| {s['n']:,} | {s['snapshots']} | {s['update_ms_median']:.1f} "
+            f"| {s['update_ms_p95']:.1f} | {s['update_ms_max']:.1f} | {s['floor_ms_median']:.1f} "
+            f"| {s['floor_ratio']:.2f} | {s['today_update_ms_median']:.1f} "
+            f"| {s['ari_vs_today_min']:.4f} / {s['ari_vs_today_mean']:.4f} / "
+            f"{s['ari_vs_today_final']:.4f} | {s['eig_err_vs_today']:.1e} "
+            f"| {s['peak_abs_mb']:,.0f} |"
+        )
+    lines += [
         "",
         "| target | bound | measured | met |",
         "|---|---:|---:|---|",

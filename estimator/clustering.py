@@ -22,6 +22,11 @@ RESTART_SAMPLE = 2000
 # Once there is a previous clustering to start from, this many fresh restarts join it:
 # the warm start follows the sets, the fresh ones keep a bad early start from sticking.
 RESTARTS_WITH_PREVIOUS = 2
+# A fresh run is refined on every point only when it beats the followed sets on the
+# subsample by this fraction of their inertia there. Fitted to the subsample, it always wins
+# there by a hair (the two optima differ by O(1 / sample size), ~5e-4 at 2,000 points):
+# refining it then cost ten full Lloyd iterations per update to find the same sets.
+FRESH_MARGIN = 0.01
 
 
 @dataclass(frozen=True)
@@ -123,10 +128,11 @@ def cluster_eigenfunctions(
 
     With one: Lloyd started from the previous sets' centroids in the new eigenfunction
     space (it follows each set as the eigenfunctions change), against the best of
-    ``RESTARTS_WITH_PREVIOUS`` fresh runs. Both are refined on every point and compared
-    there (with many sets, k-means has near-equal optima that a subsample cannot tell
-    apart: choosing on the subsample made the sets flicker). Set numbers are then matched
-    to ``previous``.
+    ``RESTARTS_WITH_PREVIOUS`` fresh runs. A fresh run that beats the followed sets on the
+    subsample by ``FRESH_MARGIN`` (a different optimum, not the sample's own rounding of
+    the same one) is refined on every point and compared there (with many sets, k-means
+    has near-equal optima that a subsample cannot tell apart: choosing on the subsample
+    made the sets flicker). Set numbers are then matched to ``previous``.
     """
     n = values.shape[0]
     subsampled = n > RESTART_SAMPLE
@@ -138,7 +144,8 @@ def cluster_eigenfunctions(
         return lloyd(values, fresh.centers) if subsampled else fresh
     best = lloyd(values, _centroids(values, previous, fresh.centers))
     # Refining the fresh run on every point costs a full Lloyd: only when it may win.
-    if fresh.inertia < _inertia(sample, best.centers):
+    margin = FRESH_MARGIN if subsampled else 0.0  # on every point, the better one wins
+    if fresh.inertia < (1.0 - margin) * _inertia(sample, best.centers):
         if subsampled:
             fresh = lloyd(values, fresh.centers)
         if fresh.inertia < best.inertia:

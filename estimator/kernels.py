@@ -1,7 +1,8 @@
 """Kernels on particle positions: Gaussian (optionally periodic per axis) and polynomial.
 
-A kernel is a small frozen object with one method, ``gram(a, b)``, giving the matrix
-``[k(a_i, b_j)]``. Both solvers use only that, so adding a kernel means adding a class.
+A kernel is a small frozen object with one method, ``gram(a, b, dtype)``, giving the matrix
+``[k(a_i, b_j)]`` in that floating type. Both solvers use only that, so adding a kernel
+means adding a class.
 """
 
 from __future__ import annotations
@@ -52,10 +53,27 @@ class GaussianKernel:
     sigma: float
     period: tuple[float | None, ...] = ()
 
-    def gram(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        sq = squared_distances(embed_periodic(a, self.period), embed_periodic(b, self.period))
-        sq *= -0.5 / self.sigma**2
-        return np.exp(sq, out=sq)
+    def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+        """[k(a_i, b_j)] in ``dtype``: one matrix product on augmented coordinates gives
+        every exponent, then one exp in place (three passes over the block, not six)."""
+        a, b = embed_periodic(a, self.period), embed_periodic(b, self.period)
+        # Distances do not change under a shift: centred on b's mean, |a|^2 and |b|^2 stay
+        # small, so |a|^2 - 2 a.b + |b|^2 cancels away few digits (in float32 too).
+        shift = b.mean(axis=0)
+        a, b = a - shift, b - shift
+        scale = -0.5 / self.sigma**2
+        d = a.shape[1]
+        left = np.empty((a.shape[0], d + 2), dtype)
+        left[:, :d], left[:, d], left[:, d + 1] = a, (a * a).sum(axis=1), 1.0
+        right = np.empty((b.shape[0], d + 2), dtype)
+        right[:, :d], right[:, d], right[:, d + 1] = (
+            (-2.0 * scale) * b,
+            scale,
+            scale * (b * b).sum(axis=1),
+        )
+        exponent = left @ right.T  # scale |a_i - b_j|^2
+        np.minimum(exponent, 0.0, out=exponent)  # rounding must not give a k above 1
+        return np.exp(exponent, out=exponent)
 
 
 @dataclass(frozen=True)
@@ -65,12 +83,14 @@ class PolynomialKernel:
     degree: int = 2
     coef0: float = 1.0
 
-    def gram(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return (a @ b.T + self.coef0) ** self.degree
+    def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+        block = a.astype(dtype, copy=False) @ b.astype(dtype, copy=False).T
+        block += self.coef0
+        return block**self.degree
 
 
 Kernel = GaussianKernel | PolynomialKernel
-"""What the solvers need of a kernel: ``gram(a, b)``, the (len(a), len(b)) matrix."""
+"""What the solvers need of a kernel: ``gram(a, b, dtype)``, the (len(a), len(b)) matrix."""
 
 
 def make_kernel(

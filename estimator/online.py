@@ -77,7 +77,12 @@ class OnlineCoherentSets(BaseEstimator):
     decay : with the online operator, the factor by which older snapshots' weight is
         multiplied at each new one; 1.0 (default) is the paper's plain average.
     solver : "nystrom" (default, low rank, cost linear in n) or "exact" (dense, O(n^3)).
-    n_features : Nystrom landmarks; with n_features >= n it reproduces the exact solver.
+    n_features : Nystrom landmarks; with n_features >= n (and precision "double") it
+        reproduces the exact solver.
+    precision : "single" (default) or "double": the floating type of the Nystrom solver's
+        per-snapshot n x m blocks. Single halves an update's main cost and moves the
+        dominant rho^2 by ~1e-5 on the paper's cases; the m x m algebra and the running
+        mean are double either way. The exact solver is always double.
     n_init : k-means++ restarts per solve.
     random_state : seed (or Generator) for landmarks and k-means.
     blas_threads : BLAS threads during an update; None leaves the library's default. The
@@ -102,6 +107,7 @@ class OnlineCoherentSets(BaseEstimator):
         decay: float = 1.0,
         solver: str = "nystrom",
         n_features: int = 100,
+        precision: str = "single",
         n_init: int = 10,
         random_state: int | np.random.Generator | None = None,
         blas_threads: int | None = 1,
@@ -120,6 +126,7 @@ class OnlineCoherentSets(BaseEstimator):
         self.decay = decay
         self.solver = solver
         self.n_features = n_features
+        self.precision = precision
         self.n_init = n_init
         self.random_state = random_state
         self.blas_threads = blas_threads
@@ -376,6 +383,7 @@ class OnlineCoherentSets(BaseEstimator):
                 n_features=self.n_features,
                 rng=rng_landmarks,
                 landmark_order=landmark_order,
+                precision=self.precision,
             )
         self.reference_ = reference
         self.n_eigenvectors_ = n_eig

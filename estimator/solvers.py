@@ -18,10 +18,14 @@ import scipy.linalg
 from estimator.kernels import Kernel
 
 SOLVERS = ("nystrom", "exact")
+PRECISIONS = {"single": np.float32, "double": np.float64}
+"""Floating types of the Nystrom solver's n x m blocks (the m x m algebra is always double)."""
 
 # Landmark Gram eigenvalues below this fraction of the largest are dropped: they carry
-# rounding noise, and the eps regulariser makes their contribution negligible anyway.
-_RELATIVE_RANK_TOL = 1e-12
+# rounding noise, and the eps regulariser makes their contribution negligible anyway. A
+# snapshot's features in single precision keep fewer: its features are scaled by
+# eigenvalue^-1/2, which would blow float32's rounding of the kernel block up past use.
+_RELATIVE_RANK_TOL = {np.float64: 1e-12, np.float32: 1e-9}
 
 
 @dataclass(frozen=True)
@@ -125,15 +129,18 @@ class NystromMap:
     projection: np.ndarray
 
     @classmethod
-    def build(cls, kernel: Kernel, landmarks: np.ndarray) -> NystromMap:
+    def build(cls, kernel: Kernel, landmarks: np.ndarray, dtype: type = np.float64) -> NystromMap:
+        """The map for these landmarks, with the spectrum it will be evaluated in ``dtype``
+        truncated to what that precision can carry."""
         eigenvalues, vectors = np.linalg.eigh(kernel.gram(landmarks, landmarks))
-        keep = eigenvalues > _RELATIVE_RANK_TOL * max(eigenvalues[-1], 0.0)
+        keep = eigenvalues > _RELATIVE_RANK_TOL[dtype] * max(eigenvalues[-1], 0.0)
         if not keep.any():
             raise ValueError("the landmark Gram matrix is zero: the kernel sees no structure")
         return cls(kernel, landmarks, vectors[:, keep] / np.sqrt(eigenvalues[keep]))
 
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        return self.kernel.gram(points, self.landmarks) @ self.projection
+    def __call__(self, points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+        projection = self.projection.astype(dtype, copy=False)
+        return self.kernel.gram(points, self.landmarks, dtype) @ projection
 
 
 class NystromSolver:
@@ -148,6 +155,14 @@ class NystromSolver:
     C_i = Phi_X[O]^T Phi_Yi[O] and A_i = Phi_Yi[O]^T Phi_Yi[O] + |O| eps I; the operator's
     nonzero spectrum is that of A_X^-1 S, a symmetric-definite pencil (eigh), and the
     eigenfunction values at the data are Phi_X w.
+
+    ``precision`` is the floating type of the per-snapshot n x m work: the kernel block,
+    the features and their two products with n terms (most of an update's time).
+    "single" halves that time and memory; measured on the paper's cases it moves the
+    dominant rho^2 by about 1e-5 and leaves the labels unchanged (docs/estimator.md). The
+    m x m algebra (landmark spectra, Cholesky, the eigenproblem), the reference's features
+    and every running sum stay in double, so the errors do not accumulate over snapshots.
+    "double" reproduces the exact solver to rounding when n_features >= n.
     """
 
     def __init__(
@@ -161,8 +176,14 @@ class NystromSolver:
         n_features: int,
         rng: np.random.Generator,
         landmark_order: np.ndarray | None = None,
+        precision: str = "single",
     ):
+        if precision not in PRECISIONS:
+            raise ValueError(
+                f"unknown precision {precision!r}; expected one of {', '.join(PRECISIONS)}"
+            )
         self.kernel = kernel
+        self.dtype = PRECISIONS[precision]
         self.eps = eps
         self.scale_eps = scale_eps
         self.centre = centre
@@ -183,6 +204,8 @@ class NystromSolver:
         self.features_x = features - self.feature_mean
         reg = _regulariser(eps, n, scale_eps)
         self.gram_features_x = self.features_x.T @ self.features_x + reg * np.eye(features.shape[1])
+        # The reference's features as the snapshot products read them (a copy only if single).
+        self._features_x_blocks = self.features_x.astype(self.dtype, copy=False)
         self._digest: str | None = None
 
     @property
@@ -198,20 +221,22 @@ class NystromSolver:
 
     def _snapshot_features(self, snapshot: np.ndarray, observed: np.ndarray) -> np.ndarray:
         order = self.landmark_order[observed[self.landmark_order]]
-        feature_map = NystromMap.build(self.kernel, snapshot[order[: self.n_features]])
-        features = feature_map(snapshot if observed.all() else snapshot[observed])
+        feature_map = NystromMap.build(self.kernel, snapshot[order[: self.n_features]], self.dtype)
+        features = feature_map(snapshot if observed.all() else snapshot[observed], self.dtype)
         if self.centre:
             features -= features.mean(axis=0)
         return features
 
     def snapshot_term(self, snapshot: np.ndarray, observed: np.ndarray) -> np.ndarray:
         features_y = self._snapshot_features(snapshot, observed)
-        features_x = self.features_x if observed.all() else self.features_x[observed]
-        cross = features_x.T @ features_y
+        blocks = self._features_x_blocks
+        features_x = blocks if observed.all() else blocks[observed]
+        cross = (features_x.T @ features_y).astype(np.float64, copy=False)
         reg = _regulariser(self.eps, features_y.shape[0], self.scale_eps)
         # Phi^T Phi + reg I as a symmetric rank-k update (half the work of a full product);
         # only its lower triangle is filled, which is all the Cholesky factor reads.
-        gram_y = scipy.linalg.blas.dsyrk(1.0, features_y, trans=1, lower=1)
+        syrk = scipy.linalg.blas.dsyrk if self.dtype == np.float64 else scipy.linalg.blas.ssyrk
+        gram_y = syrk(1.0, features_y, trans=1, lower=1).astype(np.float64, copy=False)
         gram_y[np.diag_indices_from(gram_y)] += reg
         # C A^-1 C^T through a Cholesky factor keeps the result symmetric to rounding.
         half = scipy.linalg.solve_triangular(

@@ -52,13 +52,16 @@ SCALE_FIELDS = {
     "peak_abs_mb",
     "baseline_mb",
     "peak_reset",
+    "precision",
+    "floor_ms_median",
+    "floor_ratio",
+    "today_update_ms_median",
+    "ari_vs_today_min",
+    "ari_vs_today_mean",
+    "ari_vs_today_final",
+    "eig_err_vs_today",
 }
-TARGET_NAMES = {
-    "scale_update_ms_median",
-    "scale_peak_mb",
-    "nystrom_ari_vs_exact",
-    "nystrom_eig_err_vs_exact",
-}
+TARGET_NAMES = set(benchmark.TARGETS)
 
 
 def positive(value) -> bool:
@@ -88,6 +91,7 @@ def test_layout(quick):
     for row in results["comparison"]:
         assert ROW_FIELDS <= set(row), ROW_FIELDS - set(row)
     assert SCALE_FIELDS <= set(results["scale"])
+    assert SCALE_FIELDS <= set(results["large"]) and results["large"]["n"] > results["scale"]["n"]
     assert set(results["targets"]) == TARGET_NAMES
     solvers = {"nystrom", "exact"} | ({"exact-offline", "deeptime-kcca"} if HAS_DEEPTIME else set())
     for solver in solvers:
@@ -166,8 +170,31 @@ def test_targets_follow_the_measurements(quick):
     assert targets["nystrom_eig_err_vs_exact"]["measured"] == max(
         r["eig_err_vs_exact"] for r in nystrom
     )
-    assert targets["scale_update_ms_median"]["target"] == 50.0
+    large = results["large"]
+    assert targets["scale_floor_ratio"]["measured"] == scale["floor_ratio"]
+    assert scale["floor_ratio"] == pytest.approx(
+        scale["update_ms_median"] / scale["floor_ms_median"]
+    )
+    assert targets["large_update_ms_median"]["measured"] == large["update_ms_median"]
+    assert targets["large_update_ms_median"]["n"] == large["n"]
+    # The issue's bars, at the paper's scale and five times it.
+    assert targets["scale_update_ms_median"]["target"] == 20.0
+    assert targets["scale_update_ms_p95"]["target"] == 30.0
+    assert targets["scale_floor_ratio"]["target"] == 1.0
+    assert targets["large_update_ms_median"]["target"] == 100.0
+    assert targets["large_peak_mb"]["target"] == 2048
     assert targets["nystrom_ari_vs_exact"]["target"] == 0.98
+
+
+def test_the_default_is_held_to_todays_solver(quick):
+    """The quick run's labels against today's arithmetic and clustering: the same sets by
+    the end (the quick run stops at t = 2, while the sets still form: single snapshots
+    can differ more), and the comparison is not with itself (today's runs in double)."""
+    results, _ = quick
+    for run in (results["scale"], results["large"]):
+        assert run["ari_vs_today_min"] <= run["ari_vs_today_mean"] <= 1.0
+        assert run["ari_vs_today_mean"] >= 0.98 and run["ari_vs_today_final"] >= 0.99
+        assert 0.0 < run["eig_err_vs_today"] < 1e-3
 
 
 def test_prints_the_markdown_table(quick):

@@ -189,13 +189,32 @@ KERNELS = {
 }
 
 
-def fit_pair(trajectory, n_features, **params):
-    """The exact and the Nystrom estimator fitted on the same data with the same seed."""
+def fit_pair(trajectory, n_features, precision="double", **params):
+    """The exact and the Nystrom estimator fitted on the same data with the same seed (in
+    double precision unless said: the exact solver's)."""
     exact = OnlineCoherentSets(solver="exact", random_state=0, **params).fit(trajectory)
     low_rank = OnlineCoherentSets(
-        solver="nystrom", n_features=n_features, random_state=0, **params
+        solver="nystrom", n_features=n_features, precision=precision, random_state=0, **params
     ).fit(trajectory)
     return exact, low_rank
+
+
+@pytest.mark.parametrize("missing", [False, True], ids=["complete", "missing-rows"])
+@pytest.mark.parametrize("kernel", KERNELS.values(), ids=KERNELS)
+def test_single_precision_blocks_keep_the_spectrum_and_the_labels(trajectories, kernel, missing):
+    """float32 n x m blocks (the default) against the exact solver, every particle a
+    landmark (the worst conditioning the landmark spectra get): rho^2 within 1e-4, the
+    same labels."""
+    name, params = kernel
+    trajectory = trajectories[f"{name}-missing" if missing else name]
+    exact, single = fit_pair(trajectory, trajectory.shape[1], precision="single", **params)
+    np.testing.assert_allclose(single.eigenvalues_, exact.eigenvalues_, rtol=0, atol=1e-4)
+    assert adjusted_rand_score(exact.labels_, single.labels_) == 1.0
+
+
+def test_unknown_precision_is_refused_by_name(trajectories):
+    with pytest.raises(ValueError, match="unknown precision 'half'"):
+        OnlineCoherentSets(precision="half").partial_fit(trajectories["gyre"][0])
 
 
 @pytest.mark.parametrize("missing", [False, True], ids=["complete", "missing-rows"])
