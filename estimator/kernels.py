@@ -84,7 +84,7 @@ class PolynomialKernel:
     coef0: float = 1.0
 
     def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        block = a.astype(dtype, copy=False) @ b.astype(dtype, copy=False).T
+        block: np.ndarray = a.astype(dtype, copy=False) @ b.astype(dtype, copy=False).T
         block += self.coef0
         return block**self.degree
 

@@ -25,7 +25,7 @@ PRECISIONS = {"single": np.float32, "double": np.float64}
 # rounding noise, and the eps regulariser makes their contribution negligible anyway. A
 # snapshot's features in single precision keep fewer: its features are scaled by
 # eigenvalue^-1/2, which would blow float32's rounding of the kernel block up past use.
-_RELATIVE_RANK_TOL = {np.float64: 1e-12, np.float32: 1e-9}
+_RELATIVE_RANK_TOL: dict[type, float] = {np.float64: 1e-12, np.float32: 1e-9}
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ class NystromMap:
         return cls(kernel, landmarks, vectors[:, keep] / np.sqrt(eigenvalues[keep]))
 
     def __call__(self, points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        projection = self.projection.astype(dtype, copy=False)
+        projection: np.ndarray = self.projection.astype(dtype, copy=False)
         return self.kernel.gram(points, self.landmarks, dtype) @ projection
 
 
