@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="fleet/fusion/query: label this point too (repeatable)",
     )
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
-    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (5)")
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait")
     add_zenoh_arguments(parser)
 
 

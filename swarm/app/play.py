@@ -154,7 +154,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="a recording")
     parser.add_argument(
-        "--speed", type=float, default=1.0, help="times recorded time (default 1: as recorded)"
+        "--speed", type=float, default=1.0, help="times recorded time (1: as recorded)"
     )
     parser.add_argument(
         "--keys",
@@ -167,7 +167,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--linger",
         type=float,
         default=LINGER,
-        help=f"seconds to stay connected after the last message, so it is delivered ({LINGER:g})",
+        help="seconds to stay connected after the last message, so it is delivered",
     )
     add_zenoh_arguments(parser)
 

@@ -26,7 +26,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 
-from swarm.wire import recording
+from swarm.wire import keys, recording
 
 if TYPE_CHECKING:
     from swarm.app.scenario import ProcessPlan, Scenario
@@ -170,13 +170,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--chunk-kib",
         type=int,
         default=CHUNK_BYTES // 1024,
-        help=f"close a chunk at this many KiB ({CHUNK_BYTES // 1024})",
+        help="close a chunk at this many KiB",
     )
     parser.add_argument(
         "--chunk-seconds",
         type=float,
         default=CHUNK_SECONDS,
-        help=f"... or this old: the most a crash loses ({CHUNK_SECONDS:g})",
+        help="... or this many seconds old: the most a crash loses",
     )
     add_zenoh_arguments(parser)
 
@@ -241,7 +241,11 @@ def serve(
         inbox.put(Sample(str(sample.key_expr), sample.payload.to_bytes(), now, stamp,
                          zenoh_encoding=str(sample.encoding)))  # fmt: skip
 
+    chosen = [zenoh.KeyExpr(key) for key in key_exprs]
+
     def on_token(sample: zenoh.Sample) -> None:
+        if not any(key.intersects(sample.key_expr) for key in chosen):
+            return
         now = time.time_ns()
         alive = sample.kind == zenoh.SampleKind.PUT
         inbox.put(Sample(str(sample.key_expr), recording.presence_payload(alive), now, now, True))
@@ -256,8 +260,14 @@ def serve(
         try:
             for key in key_exprs:
                 declared.append(session.declare_subscriber(key, on_sample))
+            # Tokens live under the presence prefix, the only place a secure router lets
+            # anyone watch them: one liveliness subscriber there, filtered by the chosen keys.
+            presence = zenoh.KeyExpr(keys.ALL_PRESENCE)
+            if any(key.intersects(presence) for key in chosen):
                 liveliness = session.liveliness()
-                declared.append(liveliness.declare_subscriber(key, on_token, history=True))
+                declared.append(
+                    liveliness.declare_subscriber(keys.ALL_PRESENCE, on_token, history=True)
+                )
             log.info("recorder ready: %s into %s", " ".join(key_exprs), writer.path)
             run_until_signal(StatusLogger(status, log), 5.0, stop=stopper)
         finally:

@@ -65,16 +65,18 @@ def test_tank_coherent_boat_arrives_and_unaware_boat_does_not(tmp_path, free_por
 
     summary_path = tmp_path / "summary.json"
     figure = tmp_path / "tank.png"
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
     code = up.run(
-        argparse.Namespace(
-            scenario=smaller_tank(tmp_path),
-            duration=None,
-            summary=summary_path,
-            figure=figure,
-            router=f"tcp/127.0.0.1:{free_port}",
-            dry_run=False,
+        parser.parse_args(
+            [
+                str(smaller_tank(tmp_path)),
+                "--out", str(summary_path),
+                "--figure", str(figure),
+                "--router", f"tcp/127.0.0.1:{free_port}",
+            ]
         )
-    )
+    )  # fmt: skip
     summary = json.loads(summary_path.read_text())
     assert code == 0, summary["ended_by"]
     assert summary["ended_by"] == "done"
