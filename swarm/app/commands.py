@@ -14,6 +14,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "demo": ("swarm.app.demo", "run the main demo end to end and write its figure"),
     "up": ("swarm.app.up", "run a scenario (deploy/*.toml): start, supervise and stop it"),
     "ps": ("swarm.app.ps", "list the live processes of the swarm (presence tokens)"),
+    "view": ("swarm.app.view", "live operator view in a browser, offline (rerun web viewer)"),
     "certs": ("swarm.app.certs_cli", "TLS certificates and access rules of a secure deployment"),
     "signing": ("swarm.app.signing_keys", "MAVLink 2 signing key files: make one, check one"),
     "mission": ("planner.mission_cli", "upload/download/clear a vehicle's MAVLink mission"),

@@ -57,6 +57,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dry-run", action="store_true", help="print each process's command line and exit"
     )
+    parser.add_argument(
+        "--view",
+        nargs="?",
+        const="",
+        metavar="'VIEW OPTIONS'",
+        help="also run the live view (swarm view, docs/view.md) and keep the scenario running "
+        "until Ctrl-C or the duration; swarm view's options go quoted as one, e.g. "
+        "--view='--bind 0.0.0.0 --web-port 9090'",
+    )
 
 
 def _positive_float(text: str) -> float:
@@ -80,6 +89,10 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         scenario = load_scenario(args.scenario, args.router)
         if getattr(args, "certs", None) is not None:
             scenario = scenario.with_certs(args.certs)
+        if getattr(args, "view", None) is not None:
+            from swarm.app.view import scenario_with_view
+
+            scenario = scenario_with_view(scenario, args.view)
     except ScenarioError as exc:
         log.error("%s: %s", args.scenario, exc)
         return 2
