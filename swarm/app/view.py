@@ -135,6 +135,9 @@ class RerunServer:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            # Its own session: a Ctrl-C (or the launcher's signal to the view's group) reaches
+            # the view only, which flushes its data, then stops the server.
+            start_new_session=True,
             preexec_fn=_die_with_parent,
         )
         self._stderr: list[str] = []
