@@ -4,8 +4,9 @@ A zenoh subscriber of the fusion's sets, every sensor role's messages and the pl
 mission statuses; each message is decoded with the channel table's decoder, drawn by
 swarm.app.view_entities (pure) and logged to rerun. rerun's own server (the ``rerun`` CLI
 of the rerun-sdk wheel, a child process) serves the web viewer (``--web-port``) and the
-data (``--grpc-port``) on ``--bind`` (loopback unless asked). A malformed message is
-counted and skipped. Runs until SIGINT/SIGTERM; docs/view.md says how to open it.
+data (``--grpc-port``) on ``--bind`` (loopback unless asked). The newest message of each
+key is drawn ``--rate`` times a second; a malformed one is counted and skipped. Runs until
+SIGINT/SIGTERM; docs/view.md says how to open it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ from urllib.parse import quote
 
 from swarm.app import view_entities as ve
 from swarm.wire import keys, roles, schemas
-from swarm.wire.mailbox import PayloadQueue
 from swarm.wire.rejects import RejectCounter
 
 if TYPE_CHECKING:
@@ -41,7 +41,6 @@ log = logging.getLogger(__name__)
 
 INSTALL_HINT = "swarm view needs the view extra: pip install 'flowswarm[view]' (rerun-sdk)"
 SERVER_START_TIMEOUT = 30.0
-QUEUE_CAPACITY = 64  # per subscription: a viewer that falls behind drops the oldest
 WILDCARD_BINDS = ("0.0.0.0", "::")
 
 
@@ -288,51 +287,73 @@ class Drawer:
         return f"status: drawn {drawn}; skipped={self.rejects.total}"
 
 
+class LatestByKey:
+    """One subscription's mailbox: the newest payload of each key (each observer, each boat).
+
+    The page's viewer ingests data as fast as it draws, which with a software rasterizer is
+    a few frames a second: drawing every message of a 10 Hz swarm would leave it minutes
+    behind. So the view draws the newest message of each key at ``--rate``, and counts the
+    ones it skipped (``superseded``). ``put`` only swaps a reference: a zenoh callback can
+    call it without stalling the session.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, bytes] = {}
+        self.superseded = 0
+
+    def put(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            if key in self._latest:
+                self.superseded += 1
+            self._latest[key] = payload
+
+    def take_all(self) -> list[bytes]:
+        with self._lock:
+            out = list(self._latest.values())
+            self._latest.clear()
+        return out
+
+
 class Viewer:
-    """Subscribes to every Subscription: each callback only queues bytes, and one worker
-    thread per subscription hands them to the Drawer."""
+    """Subscribes to every Subscription (callbacks only keep the newest payload of each
+    key) and, from one worker thread, hands them to the Drawer ``rate`` times a second."""
 
-    def __init__(self, session: zenoh.Session, drawer: Drawer | None = None):
+    def __init__(self, session: zenoh.Session, rate: float, drawer: Drawer | None = None):
         self.drawer = drawer if drawer is not None else Drawer()
+        self.period = 1.0 / rate
         self._stop = threading.Event()
-        self._queues: list[PayloadQueue] = []
-        self._threads: list[threading.Thread] = []
-        self._subscribers = []
-        for sub in subscriptions():
-            inbox = PayloadQueue(QUEUE_CAPACITY)
-            thread = threading.Thread(
-                target=self._work, args=(sub, inbox), name=f"view-{sub.name}", daemon=True
-            )
-            thread.start()
-            self._queues.append(inbox)
-            self._threads.append(thread)
-            self._subscribers.append(session.declare_subscriber(sub.key, _enqueue(inbox)))
+        self._boxes = [(sub, LatestByKey()) for sub in subscriptions()]
+        self._subscribers = [
+            session.declare_subscriber(sub.key, _keep_latest(box)) for sub, box in self._boxes
+        ]
+        self._thread = threading.Thread(target=self._work, name="view", daemon=True)
+        self._thread.start()
 
-    def _work(self, sub: Subscription, inbox: PayloadQueue) -> None:
-        while not self._stop.is_set():
-            payload = inbox.take(0.2)
-            if payload is not None:
-                self.drawer(sub, payload)
+    def _work(self) -> None:
+        while not self._stop.wait(self.period):
+            for sub, box in self._boxes:
+                for payload in box.take_all():
+                    self.drawer(sub, payload)
 
     def status_line(self) -> str:
-        dropped = sum(q.dropped for q in self._queues)
-        return f"{self.drawer.status_line()} dropped={dropped}"
+        superseded = sum(box.superseded for _, box in self._boxes)
+        return f"{self.drawer.status_line()} superseded={superseded}"
 
     def close(self) -> None:
         from swarm.wire.session import undeclare
 
         undeclare(*self._subscribers)
         self._stop.set()
-        for thread in self._threads:
-            thread.join(5.0)
+        self._thread.join(5.0)
 
 
-def _enqueue(inbox: PayloadQueue) -> Callable[[Any], None]:
+def _keep_latest(box: LatestByKey) -> Callable[[Any], None]:
     def on_sample(sample: Any) -> None:
         try:
-            inbox.put(sample.payload.to_bytes())
+            box.put(str(sample.key_expr), sample.payload.to_bytes())
         except Exception:  # a callback must never raise into zenoh
-            log.exception("view: cannot queue a sample")
+            log.exception("view: cannot keep a sample")
 
     return on_sample
 
@@ -390,6 +411,16 @@ def _port(text: str) -> int:
     return value
 
 
+def _positive_rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < value <= 100:
+        raise argparse.ArgumentTypeError(f"a rate is in (0, 100] Hz, got {text!r}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.wire.config import add_zenoh_arguments
 
@@ -414,6 +445,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="host name or address in the printed URL (default: the bind address, or this "
         "machine's name with --bind 0.0.0.0)",
+    )
+    parser.add_argument(
+        "--rate",
+        type=_positive_rate,
+        default=2.0,
+        metavar="HZ",
+        help="draw the newest message of each key this often (default 2): a page's viewer "
+        "without a GPU keeps up with a few updates a second",
     )
     parser.add_argument(
         "--memory-limit",
@@ -467,7 +506,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         except SessionError as exc:
             log.error("%s", exc)
             return 1
-        viewer = Viewer(session)
+        viewer = Viewer(session, args.rate)
         stack.callback(viewer.close)
         url = page_url(shown_host(args.bind, args.host), args.web_port, args.grpc_port)
         log.info("view ready: open %s", url)

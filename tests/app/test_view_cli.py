@@ -141,3 +141,19 @@ def test_every_entity_kind_becomes_a_rerun_archetype():
 def test_the_rerun_cli_ships_in_the_wheel():
     pytest.importorskip("rerun")
     assert Path(view.rerun_cli()).is_file()
+
+
+def test_the_mailbox_keeps_the_newest_payload_of_each_key():
+    box = view.LatestByKey()
+    box.put("fleet/observer/a/observations", b"a1")
+    box.put("fleet/observer/b/observations", b"b1")
+    box.put("fleet/observer/a/observations", b"a2")
+    assert sorted(box.take_all()) == [b"a2", b"b1"]
+    assert box.superseded == 1 and box.take_all() == []
+
+
+def test_a_rate_must_be_positive(capsys):
+    assert parse(view, ["--rate", "0.5"]).rate == 0.5
+    with pytest.raises(SystemExit):
+        parse(view, ["--rate", "0"])
+    assert "--rate" in capsys.readouterr().err
