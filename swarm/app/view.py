@@ -127,6 +127,7 @@ class RerunServer:
         )
         argv = [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port)]
         argv += ["--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit]
+        argv += ["--newest-first"]  # a page opened late shows the present first, then history
         self.popen = subprocess.Popen(
             argv,
             env=env,

@@ -12,7 +12,9 @@ on that condition, with a generous deadline (the viewer takes ~20-25 s on 2 core
 import os
 import shutil
 import signal
+import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -69,12 +71,71 @@ def test_the_pixel_checks_fail_on_a_blank_or_single_colour_page():
     assert set_colour_pixels(one_set) == [100, 0, 0]
 
 
+@dataclass
+class PageLook:
+    """What the browser saw: the last screenshot, its set-colour pixel counts and distinct
+    colours, (s, fewest set pixels, colours) over time, refused requests, console lines."""
+
+    png: bytes = b""
+    counts: list[int] = field(default_factory=lambda: [0, 0, 0])
+    variety: int = 0
+    seen: list[tuple[int, int, int]] = field(default_factory=list)
+    refused: list[str] = field(default_factory=list)
+    console: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def drawn(self) -> bool:
+        return min(self.counts) >= SET_PIXELS and self.variety >= MIN_COLOURS
+
+
+def look_at(url: str, deadline: float = PAGE_DEADLINE, settle: float = 0.0) -> PageLook:
+    """Open ``url`` in headless chromium, refusing every request that leaves this machine,
+    and screenshot it every 2 s until the sets are drawn (then ``settle`` s more) or
+    ``deadline`` s have passed."""
+    from playwright.sync_api import sync_playwright
+
+    look, started = PageLook(), time.monotonic()
+
+    def loopback_only(route):
+        if route.request.url.startswith(("http://127.0.0.1", "ws://127.0.0.1")):
+            route.continue_()
+        else:
+            look.refused.append(route.request.url)
+            route.abort()
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            # Loading the wasm viewer and each screenshot wait on a busy software renderer.
+            page.set_default_timeout(deadline * 1000)
+            page.on("console", lambda m: look.console.append(m.text))
+            page.route("**/*", loopback_only)
+            page.goto(url)
+            while time.monotonic() - started < deadline:
+                page.wait_for_timeout(2000)  # the wasm app draws in its own time
+                look.png = page.screenshot()
+                image = decode_png(look.png)
+                look.counts, look.variety = set_colour_pixels(image), distinct_colours(image)
+                look.seen.append(
+                    (round(time.monotonic() - started), min(look.counts), look.variety)
+                )
+                if look.drawn:
+                    if settle:
+                        page.wait_for_timeout(settle * 1000)
+                        look.png = page.screenshot()
+                    break
+        finally:
+            browser.close()
+    look.seconds = time.monotonic() - started
+    return look
+
+
 @pytest.mark.skipif(
     CHROMIUM is None, reason="no chromium on this machine (apt-get install chromium)"
 )
 def test_a_browser_shows_the_live_view_of_small_toml(tmp_path):
-    from playwright.sync_api import sync_playwright
-
     router, web, grpc = pick_free_ports(3)
     up = RunningProcess(
         swarm_command(
@@ -87,47 +148,24 @@ def test_a_browser_shows_the_live_view_of_small_toml(tmp_path):
         url = up.wait_for_line(r"view ready: open (\S+)", timeout=120).group(1)
         assert url.startswith(f"http://127.0.0.1:{web}/?url=") and str(grpc) in url
         up.wait_for_line(r"view .*status: drawn .*sets=[1-9]", timeout=120)
-        started = time.monotonic()
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            try:
-                page = browser.new_page(viewport=VIEWPORT)
-                console: list[str] = []
-                page.on("console", lambda m: console.append(m.text))
-                refused: list[str] = []
-
-                def loopback_only(route):
-                    if route.request.url.startswith(("http://127.0.0.1", "ws://127.0.0.1")):
-                        route.continue_()
-                    else:
-                        refused.append(route.request.url)
-                        route.abort()
-
-                page.route("**/*", loopback_only)
-                page.goto(url)
-                counts, variety, shot = [0, 0, 0], 0, b""
-                seen: list[tuple[int, int, int]] = []  # (s, fewest set pixels, colours)
-                while time.monotonic() - started < PAGE_DEADLINE:
-                    page.wait_for_timeout(2000)  # the wasm app draws in its own time
-                    shot = page.screenshot()
-                    image = decode_png(shot)
-                    counts, variety = set_colour_pixels(image), distinct_colours(image)
-                    seen.append((round(time.monotonic() - started), min(counts), variety))
-                    if min(counts) >= SET_PIXELS and variety >= MIN_COLOURS:
-                        break
-                seconds = time.monotonic() - started
-            finally:
-                browser.close()
-        (tmp_path / "view.png").write_bytes(shot)
+        look = look_at(url)
+        (tmp_path / "view.png").write_bytes(look.png)
         if os.environ.get("VIEW_SCREENSHOT"):
-            Path(REPO_ROOT, os.environ["VIEW_SCREENSHOT"]).write_bytes(shot)
-        assert min(counts) >= SET_PIXELS and variety >= MIN_COLOURS, (
-            f"after {seconds:.0f} s the page shows set colours {counts} (need {SET_PIXELS} "
-            f"each) and {variety} colours (need {MIN_COLOURS}); screenshot "
-            f"{tmp_path / 'view.png'}; over time {seen}; refused {refused[:5]}; console tail:\n"
-            + "\n".join(console[-20:])
+            Path(REPO_ROOT, os.environ["VIEW_SCREENSHOT"]).write_bytes(look.png)
+        assert look.drawn, (
+            f"after {look.seconds:.0f} s the page shows set colours {look.counts} (need "
+            f"{SET_PIXELS} each) and {look.variety} colours (need {MIN_COLOURS}); screenshot "
+            f"{tmp_path / 'view.png'}; over time {look.seen}; refused {look.refused[:5]}; "
+            "console tail:\n" + "\n".join(look.console[-20:])
         )
-        print(f"page showed the sets after {seconds:.1f} s ({seen}); refused: {refused[:5]}")
+        print(f"page showed the sets after {look.seconds:.1f} s ({look.seen})")
     finally:
         code = up.stop(signal.SIGINT, timeout=60)
     assert code == 0, up.output[-3000:]
+
+
+if __name__ == "__main__":
+    # A screenshot of a running view (docs/view_tank.png): URL OUT.png [SECONDS to settle].
+    look = look_at(sys.argv[1], settle=float(sys.argv[3]) if len(sys.argv) > 3 else 0.0)
+    Path(sys.argv[2]).write_bytes(look.png)
+    print(f"drawn={look.drawn} after {look.seconds:.1f} s: {look.seen}")
