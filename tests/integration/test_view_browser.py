@@ -1,6 +1,7 @@
 """The live view in a real browser: `swarm up deploy/small.toml --view` on free ports, and
 Debian's chromium (headless, driven by playwright) loading the page with every request off
-this machine refused (the view must work with no internet).
+this machine refused (the view must work with no internet), and a malformed message on
+the sets' key that the view counts and skips.
 
 The page is a wasm app drawn into one canvas, so the test reads pixels: the screenshot must
 show the fused particles in the set palette's colours (a blank page or rerun's loading
@@ -19,9 +20,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import REPO_ROOT, RunningProcess, pick_free_ports, swarm_command, tcp_endpoint
+import zenoh
+from support import (
+    REPO_ROOT,
+    RunningProcess,
+    client_config,
+    pick_free_ports,
+    swarm_command,
+    tcp_endpoint,
+)
 
-from swarm.wire import colours
+from swarm.wire import colours, keys
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -148,6 +157,10 @@ def test_a_browser_shows_the_live_view_of_small_toml(tmp_path):
         url = up.wait_for_line(r"view ready: open (\S+)", timeout=120).group(1)
         assert url.startswith(f"http://127.0.0.1:{web}/?url=") and str(grpc) in url
         up.wait_for_line(r"view .*status: drawn .*sets=[1-9]", timeout=120)
+        # A malformed message on a key the view draws is counted and skipped, not fatal.
+        with zenoh.open(client_config(tcp_endpoint(router))) as session:
+            session.put(keys.FUSION_SETS_KEY, b"\xc1 not a CoherentSets")
+        up.wait_for_line(r"view .*skipped a message \(sets: payload, 1 so far\)", timeout=30)
         look = look_at(url)
         (tmp_path / "view.png").write_bytes(look.png)
         if os.environ.get("VIEW_SCREENSHOT"):
