@@ -16,6 +16,7 @@ import ctypes
 import functools
 import logging
 import os
+import re
 import shutil
 import signal
 import socket
@@ -42,6 +43,7 @@ log = logging.getLogger(__name__)
 INSTALL_HINT = "swarm view needs the view extra: pip install 'flowswarm[view]' (rerun-sdk)"
 SERVER_START_TIMEOUT = 30.0
 WILDCARD_BINDS = ("0.0.0.0", "::")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")  # rerun colours its log lines
 
 
 # --------------------------------------------------------------------------------------
@@ -163,11 +165,10 @@ class RerunServer:
         while waiting:
             if self.popen.poll() is not None:
                 self._reader.join(2.0)
-                said = " / ".join(self._stderr[-2:]) or "nothing"
+                said = _ANSI.sub("", self._stderr[-1]) if self._stderr else "nothing"
                 raise RuntimeError(
-                    f"the rerun server exited ({self.popen.returncode}) on {self.bind} ports "
-                    f"{self.web_port}/{self.grpc_port}: {said[-300:]} (another port: "
-                    "--web-port, --grpc-port)"
+                    f"the rerun server could not serve on {self.bind} ports {self.web_port}/"
+                    f"{self.grpc_port}: {said[-300:]} (choose others: --web-port, --grpc-port)"
                 )
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the rerun server did not listen within {timeout:g} s")

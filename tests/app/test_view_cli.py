@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import REPO_ROOT
+from support import REPO_ROOT, pick_free_port
 
 from swarm.app import up, view
 from swarm.app import view_entities as ve
@@ -157,3 +157,22 @@ def test_a_rate_must_be_positive(capsys):
     with pytest.raises(SystemExit):
         parse(view, ["--rate", "0"])
     assert "--rate" in capsys.readouterr().err
+
+
+def test_a_port_in_use_is_one_line_naming_the_flags(caplog):
+    import socket
+
+    pytest.importorskip("rerun")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        free = pick_free_port()
+        args = parse(
+            view, ["--web-port", str(port), "--grpc-port", str(free), "-e", "tcp/127.0.0.1:1"]
+        )
+        with caplog.at_level(logging.ERROR):
+            assert view.run(args) == 1
+    (line,) = caplog.messages
+    assert "Address already in use" in line and "--web-port, --grpc-port" in line
+    assert "\x1b" not in line
