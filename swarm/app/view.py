@@ -2,36 +2,26 @@
 
 A zenoh subscriber of the fusion's sets, every sensor role's messages and the planner's
 mission statuses; each message is decoded with the channel table's decoder, drawn by
-swarm.app.view_entities (pure) and logged to rerun. rerun's own server (the ``rerun`` CLI
-of the rerun-sdk wheel, a child process) serves the web viewer (``--web-port``) and the
-data (``--grpc-port``) on ``--bind`` (loopback unless asked). The newest message of each
-key is drawn ``--rate`` times a second; a malformed one is counted and skipped. Runs until
-SIGINT/SIGTERM; docs/view.md says how to open it.
+swarm.app.view_entities (pure) and logged to rerun, whose own server (swarm.app.view_rerun,
+a child process) serves the web viewer (``--web-port``) and the data (``--grpc-port``) on
+``--bind`` (loopback unless asked). The newest message of each key is drawn ``--rate``
+times a second; a malformed one is counted and skipped. Runs until SIGINT/SIGTERM;
+docs/view.md says how to open it.
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import functools
 import logging
-import os
-import re
-import shutil
-import signal
-import socket
-import subprocess
-import tempfile
 import threading
-import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
-from urllib.parse import quote
 
 from swarm.app import view_entities as ve
+from swarm.app import view_rerun as vr
 from swarm.wire import keys, roles, schemas
 from swarm.wire.rejects import RejectCounter
 
@@ -41,9 +31,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 INSTALL_HINT = "swarm view needs the view extra: pip install 'flowswarm[view]' (rerun-sdk)"
-SERVER_START_TIMEOUT = 30.0
-WILDCARD_BINDS = ("0.0.0.0", "::")
-_ANSI = re.compile(r"\x1b\[[0-9;]*m")  # rerun colours its log lines
 
 
 # --------------------------------------------------------------------------------------
@@ -76,185 +63,6 @@ def subscriptions() -> tuple[Subscription, ...]:
 
 
 # --------------------------------------------------------------------------------------
-# The rerun side.
-
-
-def page_url(host: str, web_port: int, grpc_port: int) -> str:
-    """The page to open: the web viewer, told where its data is (``?url=``)."""
-    source = f"rerun+http://{_url_host(host)}:{grpc_port}/proxy"
-    return f"http://{_url_host(host)}:{web_port}/?url={quote(source, safe='')}"
-
-
-def _url_host(host: str) -> str:
-    return f"[{host}]" if ":" in host else host
-
-
-def shown_host(bind: str, host: str | None) -> str:
-    """The host name the printed URL uses: ``--host``, else the bind address, else (bound to
-    every interface) this machine's name."""
-    if host:
-        return host
-    return socket.gethostname() if bind in WILDCARD_BINDS else bind
-
-
-def rerun_cli() -> Path:
-    """The ``rerun`` program shipped in the rerun-sdk wheel (rerun_cli package)."""
-    import rerun_cli  # type: ignore[import-not-found]
-
-    return Path(rerun_cli.__file__).parent / "rerun"
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM it when the view dies, even by SIGKILL (Linux)."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-class RerunServer:
-    """The ``rerun --serve-web`` child: web viewer and gRPC proxy on ``bind``.
-
-    Its analytics are disabled in a config directory of its own (never the user's), so it
-    makes no connection beyond the ones the page opens.
-    """
-
-    def __init__(self, bind: str, web_port: int, grpc_port: int, memory_limit: str):
-        self.bind, self.web_port, self.grpc_port = bind, web_port, grpc_port
-        self._config = tempfile.mkdtemp(prefix="swarm-view-")
-        env = {**os.environ, "XDG_CONFIG_HOME": self._config}
-        exe = str(rerun_cli())
-        subprocess.run(
-            [exe, "analytics", "disable"], env=env, capture_output=True, timeout=30, check=False
-        )
-        argv = [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port)]
-        argv += ["--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit]
-        argv += ["--newest-first"]  # a page opened late shows the present first, then history
-        self.popen = subprocess.Popen(
-            argv,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            # Its own session: a Ctrl-C (or the launcher's signal to the view's group) reaches
-            # the view only, which flushes its data, then stops the server.
-            start_new_session=True,
-            preexec_fn=_die_with_parent,
-        )
-        self._stderr: list[str] = []
-        self._reader = threading.Thread(target=self._read, name="rerun-log", daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.popen.stderr is not None
-        for line in self.popen.stderr:
-            self._stderr.append(line.rstrip())
-            log.debug("rerun: %s", line.rstrip())
-
-    @property
-    def local(self) -> str:
-        """Where this process reaches the servers."""
-        return "127.0.0.1" if self.bind in WILDCARD_BINDS else self.bind
-
-    def wait_listening(self, timeout: float = SERVER_START_TIMEOUT) -> None:
-        """Until both ports accept connections; RuntimeError (with rerun's last words) if it
-        exits or takes longer."""
-        deadline = time.monotonic() + timeout
-        waiting = [self.web_port, self.grpc_port]
-        while waiting:
-            if self.popen.poll() is not None:
-                self._reader.join(2.0)
-                said = _ANSI.sub("", self._stderr[-1]) if self._stderr else "nothing"
-                raise RuntimeError(
-                    f"the rerun server could not serve on {self.bind} ports {self.web_port}/"
-                    f"{self.grpc_port}: {said[-300:]} (choose others: --web-port, --grpc-port)"
-                )
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the rerun server did not listen within {timeout:g} s")
-            try:
-                with socket.create_connection((self.local, waiting[0]), timeout=0.5):
-                    waiting.pop(0)
-            except OSError:
-                time.sleep(0.1)
-
-    def close(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.terminate()
-            try:
-                self.popen.wait(10.0)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait()
-        shutil.rmtree(self._config, ignore_errors=True)
-
-
-def blueprint() -> Any:
-    """The layout: the map beside the three time series."""
-    import rerun.blueprint as rrb
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            # Origin "/" so that the y flip logged on "world" applies (an origin's own
-            # transform does not).
-            rrb.Spatial2DView(name="flow", origin="/", contents=[f"/{ve.MAP}/**"]),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="dominant eigenvalues", origin=f"/{ve.EIGENVALUES}"),
-                rrb.TimeSeriesView(name="fusion latency (ms)", origin=f"/{ve.LATENCY}"),
-                rrb.TimeSeriesView(name="boat energy (effort, m^2/s)", origin=f"/{ve.ENERGY}"),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=False,
-    )
-
-
-def archetype(entity: ve.Entity) -> Any:
-    """The rerun archetype of one entity of view_entities."""
-    import rerun as rr
-
-    if isinstance(entity, ve.Points):
-        return rr.Points2D(
-            entity.positions,
-            colors=entity.colours,
-            radii=rr.Radius.ui_points(entity.radius),
-            labels=list(entity.labels) if entity.labels else None,
-        )
-    if isinstance(entity, ve.Lines):
-        return rr.LineStrips2D(
-            list(entity.strips),
-            colors=list(entity.colours),
-            radii=rr.Radius.ui_points(entity.radius),
-            labels=list(entity.labels) if entity.labels else None,
-        )
-    if isinstance(entity, ve.Boxes):
-        return rr.Boxes2D(
-            mins=entity.mins, sizes=entity.sizes, colors=entity.colour, labels=list(entity.labels)
-        )
-    if isinstance(entity, ve.Scalar):
-        return rr.Scalars(entity.value)
-    raise TypeError(f"no archetype for {type(entity).__name__}")
-
-
-def log_frame(frame: ve.Frame) -> None:
-    import rerun as rr
-
-    rr.set_time("stamp", timestamp=frame.stamp)
-    for entity in frame.entities:
-        if isinstance(entity, ve.Raster):
-            # The image's pixels laid on the map: translation and scale from the cell grid.
-            rr.log(
-                entity.path,
-                rr.Transform3D(
-                    translation=[*entity.origin, 0.0], scale=[entity.cell, entity.cell, 1.0]
-                ),
-                rr.Image(entity.rgba, draw_order=ve.REGION_DRAW_ORDER),
-            )
-        else:
-            rr.log(entity.path, archetype(entity))
-
-
-# --------------------------------------------------------------------------------------
 # The zenoh side.
 
 
@@ -262,7 +70,7 @@ class Drawer:
     """Decodes, draws and logs one payload of a subscription; a malformed message (or one
     the viewer cannot take) is counted by reason and skipped, never raised."""
 
-    def __init__(self, draw: Callable[[ve.Frame], None] = log_frame):
+    def __init__(self, draw: Callable[[ve.Frame], None] = vr.log_frame):
         self._draw = draw
         self.rejects = RejectCounter(log, "skipped a message")
         self.drawn: dict[str, int] = {}
@@ -481,7 +289,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         )
         return 2
     try:
-        import rerun as rr
+        import rerun  # noqa: F401  (the optional extra)
     except ImportError:
         log.error("%s", INSTALL_HINT)
         return 2
@@ -491,18 +299,14 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
         log.error("%s", exc)
         return 2
     with StopSignal(event=stop) as stopper, ExitStack() as stack:
-        server = RerunServer(args.bind, args.web_port, args.grpc_port, args.memory_limit)
+        server = vr.RerunServer(args.bind, args.web_port, args.grpc_port, args.memory_limit)
         stack.callback(server.close)
         try:
             server.wait_listening()
         except RuntimeError as exc:
             log.error("%s", exc)
             return 1
-        rr.init("flowswarm", spawn=False)
-        rr.connect_grpc(f"rerun+http://{_url_host(server.local)}:{args.grpc_port}/proxy")
-        stack.callback(rr.disconnect)
-        rr.send_blueprint(blueprint(), make_active=True)
-        rr.log(ve.MAP, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)  # north up
+        stack.callback(vr.connect(server))
         try:
             session = stack.enter_context(open_session(config))
         except SessionError as exc:
@@ -510,7 +314,7 @@ def run(args: argparse.Namespace, *, stop: threading.Event | None = None) -> int
             return 1
         viewer = Viewer(session, args.rate)
         stack.callback(viewer.close)
-        url = page_url(shown_host(args.bind, args.host), args.web_port, args.grpc_port)
+        url = vr.page_url(vr.shown_host(args.bind, args.host), args.web_port, args.grpc_port)
         log.info("view ready: open %s", url)
         run_until_signal(StatusLogger(viewer, log), period=5.0, stop=stopper)
         log.info("%s", viewer.status_line())

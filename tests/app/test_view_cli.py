@@ -12,6 +12,7 @@ from support import REPO_ROOT, pick_free_port
 
 from swarm.app import up, view
 from swarm.app import view_entities as ve
+from swarm.app import view_rerun as vr
 from swarm.app.scenario import ScenarioError
 from swarm.wire import keys, roles, schemas
 
@@ -27,12 +28,12 @@ def parse(command_module, argv):
 def test_defaults_listen_on_loopback_and_the_url_names_both_ports():
     args = parse(view, [])
     assert (args.bind, args.web_port, args.grpc_port) == ("127.0.0.1", 9090, 9876)
-    assert view.page_url("127.0.0.1", 9090, 9876) == (
+    assert vr.page_url("127.0.0.1", 9090, 9876) == (
         "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
     )
-    assert view.page_url("::1", 1, 2).startswith("http://[::1]:1/?url=rerun%2Bhttp%3A%2F%2F%5B")
-    assert view.shown_host("0.0.0.0", None) not in ("", "0.0.0.0")
-    assert view.shown_host("0.0.0.0", "boat-laptop") == "boat-laptop"
+    assert vr.page_url("::1", 1, 2).startswith("http://[::1]:1/?url=rerun%2Bhttp%3A%2F%2F%5B")
+    assert vr.shown_host("0.0.0.0", None) not in ("", "0.0.0.0")
+    assert vr.shown_host("0.0.0.0", "boat-laptop") == "boat-laptop"
 
 
 @pytest.mark.parametrize("bad", ["0", "65536", "http"])
@@ -130,17 +131,17 @@ def test_every_entity_kind_becomes_a_rerun_archetype():
     points = ve.Points("p", np.zeros((2, 2)), np.zeros((2, 3), np.uint8), labels=("a", "b"))
     lines = ve.Lines("l", (np.zeros((2, 2)),), ((1, 2, 3),))
     boxes = ve.Boxes("b", np.zeros((1, 2)), np.ones((1, 2)), (1, 2, 3), ("fov",))
-    assert isinstance(view.archetype(points), rr.Points2D)
-    assert isinstance(view.archetype(lines), rr.LineStrips2D)
-    assert isinstance(view.archetype(boxes), rr.Boxes2D)
-    assert isinstance(view.archetype(ve.Scalar("s", 1.0)), rr.Scalars)
+    assert isinstance(vr.archetype(points), rr.Points2D)
+    assert isinstance(vr.archetype(lines), rr.LineStrips2D)
+    assert isinstance(vr.archetype(boxes), rr.Boxes2D)
+    assert isinstance(vr.archetype(ve.Scalar("s", 1.0)), rr.Scalars)
     with pytest.raises(TypeError):
-        view.archetype(ve.Raster("r", np.zeros((1, 1, 4), np.uint8), (0.0, 0.0), 1.0))
+        vr.archetype(ve.Raster("r", np.zeros((1, 1, 4), np.uint8), (0.0, 0.0), 1.0))
 
 
 def test_the_rerun_cli_ships_in_the_wheel():
     pytest.importorskip("rerun")
-    assert Path(view.rerun_cli()).is_file()
+    assert Path(vr.rerun_cli()).is_file()
 
 
 def test_the_mailbox_keeps_the_newest_payload_of_each_key():
