@@ -82,7 +82,7 @@ class RerunServer:
     def __init__(self, bind: str, web_port: int, grpc_port: int, memory_limit: str):
         self.bind, self.web_port, self.grpc_port = bind, web_port, grpc_port
         self._config = tempfile.mkdtemp(prefix="swarm-view-")
-        env = {**os.environ, "XDG_CONFIG_HOME": self._config}
+        env = {**os.environ, "XDG_CONFIG_HOME": self._config, "XDG_DATA_HOME": self._config}
         exe = str(rerun_cli())
         subprocess.run(
             [exe, "analytics", "disable"], env=env, capture_output=True, timeout=30, check=False

@@ -65,6 +65,17 @@ def distinct_colours(image: np.ndarray) -> int:
     return int(np.unique(flat[:, 0] << 16 | flat[:, 1] << 8 | flat[:, 2]).size)
 
 
+def listening_on(port: int) -> set[str]:
+    """The IPv4 addresses with a socket listening on TCP ``port`` (Linux /proc/net/tcp)."""
+    found = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        address, hex_port = local.split(":")
+        if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+            found.add(".".join(str(b) for b in reversed(bytes.fromhex(address))))
+    return found
+
+
 def decode_png(data: bytes) -> np.ndarray:
     import io
 
@@ -156,6 +167,8 @@ def test_a_browser_shows_the_live_view_of_small_toml(tmp_path):
     try:
         url = up.wait_for_line(r"view ready: open (\S+)", timeout=120).group(1)
         assert url.startswith(f"http://127.0.0.1:{web}/?url=") and str(grpc) in url
+        # Loopback only unless asked: both servers listen on 127.0.0.1 and nowhere else.
+        assert listening_on(web) == {"127.0.0.1"} and listening_on(grpc) == {"127.0.0.1"}
         up.wait_for_line(r"view .*status: drawn .*sets=[1-9]", timeout=120)
         # A malformed message on a key the view draws is counted and skipped, not fatal.
         with zenoh.open(client_config(tcp_endpoint(router))) as session:
