@@ -177,3 +177,22 @@ def test_a_port_in_use_is_one_line_naming_the_flags(caplog):
     (line,) = caplog.messages
     assert "Address already in use" in line and "--web-port, --grpc-port" in line
     assert "\x1b" not in line
+
+
+def test_a_frame_is_logged_to_a_rerun_recording_under_its_entity_paths():
+    rr = pytest.importorskip("rerun")
+    positions = np.array([[0.1, 0.1], [0.5, 0.5], [1.9, 0.9], [1.0, 0.5]])
+    sets = schemas.CoherentSets(
+        t=1.0, step=3, ids=np.arange(4), labels=np.array([0, 1, 2, 1]),
+        eigenvalues=np.array([1.0, 0.9]), n_sets=3, n_observed=4, stamp=10.0,
+        source_stamps={"observer/a": 9.9}, positions=positions,
+    )  # fmt: skip
+    recording = rr.RecordingStream("flowswarm-test")
+    memory = recording.memory_recording()
+    with recording:
+        frame = ve.sets_entities(sets)
+        vr.log_frame(frame)
+    recording.flush()
+    data = memory.drain_as_bytes()
+    for path in frame.paths:  # the raster (an image and its placement) included
+        assert path.encode() in data, path
