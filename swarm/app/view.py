@@ -56,8 +56,9 @@ def subscriptions() -> tuple[Subscription, ...]:
         else:
             draw = functools.partial(ve.fix_entities, layer=f"{role.name}s")
         out.append(Subscription(role.name, source.channel.wildcard(), source.message, draw))
+    drifts = ve.DriftTracks()  # the view draws from one thread: no lock needed
     out.append(
-        Subscription("mission", keys.ALL_MISSION_STATUS, schemas.MissionStatus, ve.mission_entities)
+        Subscription("mission", keys.ALL_MISSION_STATUS, schemas.MissionStatus, drifts.entities)
     )
     return tuple(out)
 

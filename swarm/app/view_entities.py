@@ -283,3 +283,44 @@ def mission_legs(path: str, start: np.ndarray, waypoints: np.ndarray, drift: np.
         rgb.append(DRIFT_RGB if leaving_drift else WAYPOINT_RGB)
         labels.append("drift, then escape" if leaving_drift else "drive")
     return Lines(path, tuple(strips), tuple(rgb), radius=1.0, labels=tuple(labels))
+
+
+class DriftTracks:
+    """Where each boat has drifted, from its mission statuses: between two statuses its
+    mission time went on while its motors ran no longer (``motor_s`` unchanged), so the track
+    it made in between was a drift. Kept per boat, over its mission (a new mission, whose
+    time restarts, starts afresh). Not thread-safe: one worker draws every status."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, schemas.MissionStatus] = {}
+        self._strips: dict[str, list[np.ndarray]] = {}
+
+    def entities(self, status: schemas.MissionStatus) -> Frame:
+        """mission_entities, plus the boat's drift legs so far on its track."""
+        frame = mission_entities(status)
+        drift = self.update(status)
+        return frame if drift is None else Frame(frame.stamp, (*frame.entities, drift))
+
+    def update(self, status: schemas.MissionStatus) -> Lines | None:
+        previous = self._last.get(status.boat)
+        self._last[status.boat] = status
+        strips = self._strips.setdefault(status.boat, [])
+        if previous is None or status.time_s < previous.time_s:
+            strips.clear()
+        elif (
+            status.time_s > previous.time_s
+            and status.motor_s <= previous.motor_s
+            and previous.track.shape[0]
+            and status.track.shape[0] >= previous.track.shape[0]
+        ):
+            # The track points since the previous status, from its last one on.
+            strips.append(status.track[previous.track.shape[0] - 1 :])
+        if not strips:
+            return None
+        return Lines(
+            f"{MAP}/boats/{status.boat}/drift",
+            tuple(strips),
+            (DRIFT_RGB,) * len(strips),
+            radius=2.5,
+            labels=("drift",) * len(strips),
+        )

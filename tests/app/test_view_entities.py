@@ -146,3 +146,19 @@ def test_a_mission_without_track_or_waypoints_shows_the_boat_at_its_start():
     entities = by_path(ve.mission_entities(status))
     assert entities["world/boats/1/position"].positions.tolist() == [[0.5, 0.3]]
     assert "world/boats/1/track" not in entities and "world/boats/1/waypoints" not in entities
+
+
+def test_drift_legs_are_the_track_made_while_the_motors_were_off():
+    track = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.5, 0.5], [3.0, 1.0], [3.5, 1.0]])
+    drifts = ve.DriftTracks()
+    first = drifts.entities(coherent_mission(time_s=10.0, motor_s=10.0, track=track[:3]))
+    assert "world/boats/1/drift" not in first.paths  # nothing to compare with yet
+    drifting = coherent_mission(time_s=20.0, motor_s=10.0, track=track[:5])  # motors off
+    (drift,) = [e for e in drifts.entities(drifting).entities if e.path.endswith("/drift")]
+    assert [s.tolist() for s in drift.strips] == [track[2:5].tolist()]
+    assert drift.colours == (ve.DRIFT_RGB,) and drift.labels == ("drift",)
+    driving = drifts.update(coherent_mission(time_s=30.0, motor_s=15.0, track=track))
+    assert len(driving.strips) == 1  # the drift so far stays drawn, nothing added
+    # Another boat is followed on its own; a new mission (its time restarts) starts afresh.
+    assert drifts.update(coherent_mission(boat="2", time_s=5.0, track=track[:2])) is None
+    assert drifts.update(coherent_mission(time_s=0.0, motor_s=0.0, track=track[:1])) is None
