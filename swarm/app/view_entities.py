@@ -30,6 +30,7 @@ ENERGY = f"{PLOTS}/energy"
 REGION_CELLS = 96  # cells along the longer side of the sets' bounding box
 REGION_ALPHA = 90  # of 255: the particles stay visible through their region
 REGION_DRAW_ORDER = -20.0  # below everything else on the map
+BOAT_DRAW_ORDER = 50.0  # boats, their tracks, missions and the goal: above the particles
 FOV_RGB = (90, 90, 90)
 GLIDER_RGB = (0, 0, 0)
 BOAT_RGB = (20, 20, 20)
@@ -50,6 +51,7 @@ class Points:
     colours: np.ndarray  # (n, 3) uint8
     radius: float = 2.0
     labels: tuple[str, ...] | None = None
+    draw_order: float | None = None  # None: the viewer's default for its kind
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +63,7 @@ class Lines:
     colours: tuple[RGB, ...]
     radius: float = 1.0
     labels: tuple[str, ...] | None = None
+    draw_order: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -237,10 +240,13 @@ def mission_entities(status: schemas.MissionStatus) -> Frame:
             _rgb_rows(BOAT_RGB, 1),
             radius=5.0,
             labels=(f"boat {status.boat} ({status.planner}): {status.state}",),
+            draw_order=BOAT_DRAW_ORDER,
         )
     ]
     if track.shape[0] >= 2:
-        out.append(Lines(f"{base}/track", (track,), (TRACK_RGB,), radius=1.0))
+        out.append(
+            Lines(f"{base}/track", (track,), (TRACK_RGB,), radius=1.0, draw_order=BOAT_DRAW_ORDER)
+        )
     waypoints = status.waypoints
     if waypoints.shape[0]:
         drift = drift_items(waypoints)
@@ -254,6 +260,7 @@ def mission_entities(status: schemas.MissionStatus) -> Frame:
                     f"{k}: drift (motors off)" if d else f"{k}: waypoint"
                     for k, d in enumerate(drift)
                 ),
+                draw_order=BOAT_DRAW_ORDER,
             )
         )
         out.append(mission_legs(f"{base}/mission", np.asarray(status.start), waypoints, drift))
@@ -264,6 +271,7 @@ def mission_entities(status: schemas.MissionStatus) -> Frame:
             _rgb_rows(GOAL_RGB, 1),
             radius=6.0,
             labels=("goal",),
+            draw_order=BOAT_DRAW_ORDER,
         )
     )
     out.append(Scalar(f"{ENERGY}/{status.boat}", float(status.effort)))
@@ -282,7 +290,10 @@ def mission_legs(path: str, start: np.ndarray, waypoints: np.ndarray, drift: np.
         strips.append(points[k : k + 2])
         rgb.append(DRIFT_RGB if leaving_drift else WAYPOINT_RGB)
         labels.append("drift, then escape" if leaving_drift else "drive")
-    return Lines(path, tuple(strips), tuple(rgb), radius=1.0, labels=tuple(labels))
+    return Lines(
+        path, tuple(strips), tuple(rgb), radius=1.0, labels=tuple(labels),
+        draw_order=BOAT_DRAW_ORDER,
+    )  # fmt: skip
 
 
 class DriftTracks:
@@ -321,6 +332,6 @@ class DriftTracks:
             f"{MAP}/boats/{status.boat}/drift",
             tuple(strips),
             (DRIFT_RGB,) * len(strips),
-            radius=2.5,
-            labels=("drift",) * len(strips),
+            radius=2.5,  # unlabelled: the drift waypoint's label names the colour
+            draw_order=BOAT_DRAW_ORDER,
         )

@@ -191,6 +191,7 @@ def archetype(entity: ve.Entity) -> Any:
             colors=entity.colours,
             radii=rr.Radius.ui_points(entity.radius),
             labels=list(entity.labels) if entity.labels else None,
+            draw_order=entity.draw_order,
         )
     if isinstance(entity, ve.Lines):
         return rr.LineStrips2D(
@@ -198,6 +199,7 @@ def archetype(entity: ve.Entity) -> Any:
             colors=list(entity.colours),
             radii=rr.Radius.ui_points(entity.radius),
             labels=list(entity.labels) if entity.labels else None,
+            draw_order=entity.draw_order,
         )
     if isinstance(entity, ve.Boxes):
         return rr.Boxes2D(

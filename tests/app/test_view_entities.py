@@ -156,7 +156,7 @@ def test_drift_legs_are_the_track_made_while_the_motors_were_off():
     drifting = coherent_mission(time_s=20.0, motor_s=10.0, track=track[:5])  # motors off
     (drift,) = [e for e in drifts.entities(drifting).entities if e.path.endswith("/drift")]
     assert [s.tolist() for s in drift.strips] == [track[2:5].tolist()]
-    assert drift.colours == (ve.DRIFT_RGB,) and drift.labels == ("drift",)
+    assert drift.colours == (ve.DRIFT_RGB,) and drift.draw_order == ve.BOAT_DRAW_ORDER
     driving = drifts.update(coherent_mission(time_s=30.0, motor_s=15.0, track=track))
     assert len(driving.strips) == 1  # the drift so far stays drawn, nothing added
     # Another boat is followed on its own; a new mission (its time restarts) starts afresh.
