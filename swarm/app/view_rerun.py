@@ -20,6 +20,7 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ log = logging.getLogger(__name__)
 SERVER_START_TIMEOUT = 30.0
 WILDCARD_BINDS = ("0.0.0.0", "::")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")  # rerun colours its log lines
+_LOUD = re.compile(r"\b(WARN|ERROR)\b")
 
 
 def grpc_url(host: str, grpc_port: int) -> str:
@@ -100,17 +102,19 @@ class RerunServer:
             # Its own session: a Ctrl-C (or the launcher's signal to the view's group) reaches
             # the view only, which flushes its data, then stops the server.
             start_new_session=True,
-            preexec_fn=_die_with_parent,
+            preexec_fn=_die_with_parent,  # before any zenoh thread exists: safe to fork
         )
-        self._stderr: list[str] = []
+        self._stderr: deque[str] = deque(maxlen=20)  # its last words, for an error message
         self._reader = threading.Thread(target=self._read, name="rerun-log", daemon=True)
         self._reader.start()
 
     def _read(self) -> None:
         assert self.popen.stderr is not None
-        for line in self.popen.stderr:
-            self._stderr.append(line.rstrip())
-            log.debug("rerun: %s", line.rstrip())
+        for raw in self.popen.stderr:
+            line = _ANSI.sub("", raw.rstrip())
+            self._stderr.append(line)
+            # Its own warnings and errors reach the view's log; the rest only with -v.
+            log.log(logging.WARNING if _LOUD.search(line) else logging.DEBUG, "rerun: %s", line)
 
     @property
     def local(self) -> str:
@@ -125,7 +129,7 @@ class RerunServer:
         while waiting:
             if self.popen.poll() is not None:
                 self._reader.join(2.0)
-                said = _ANSI.sub("", self._stderr[-1]) if self._stderr else "nothing"
+                said = self._stderr[-1] if self._stderr else "nothing"
                 raise RuntimeError(
                     f"the rerun server could not serve on {self.bind} ports {self.web_port}/"
                     f"{self.grpc_port}: {said[-300:]} (choose others: --web-port, --grpc-port)"
