@@ -18,6 +18,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "get": ("swarm.app.get", "ask a queryable (e.g. fleet/fusion/query), print the replies"),
     "record": ("swarm.app.record", "record every sample on chosen keys into an MCAP file"),
     "play": ("swarm.app.play", "publish an MCAP recording over zenoh again, in recorded time"),
+    "view": ("swarm.app.view", "live operator view in a browser, offline (rerun web viewer)"),
     "certs": ("swarm.app.certs_cli", "TLS certificates and access rules of a secure deployment"),
     "signing": ("swarm.app.signing_keys", "MAVLink 2 signing key files: make one, check one"),
     "mission": ("planner.mission_cli", "upload/download/clear a vehicle's MAVLink mission"),
