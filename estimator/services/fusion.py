@@ -29,8 +29,11 @@ from estimator.checkpoint import FusionCheckpoint, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
+from estimator.services.limits import message_budgets
 from estimator.services.resume import Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
+from swarm.wire.budgets import SourceBudgets
+from swarm.wire.guard import GuardedSubscriber
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
 from swarm.wire.queries import QueryWorker
@@ -68,6 +71,7 @@ class FusionService:
         checkpoints: CheckpointWriter | None = None,
         history_wait: float = 2.0,
         history_timeout: float = 10.0,
+        budgets: SourceBudgets | None = None,
     ):
         self.session = session
         self.fuser = fuser
@@ -77,6 +81,8 @@ class FusionService:
         self._skips = RejectCounter(log, "skipped snapshot", interval=warn_interval)
         self._query_warnings = RejectCounter(log, "refused query", interval=warn_interval)
         self._sources = {r.name: r.source for r in roles.sources()}
+        # Per-sender budgets, checked before a sample is decoded (docs/fusion.md).
+        self.budgets = budgets if budgets is not None else message_budgets()
         self._inbox: queue.Queue[Any] = queue.Queue(maxsize=inbox_size)
         self._work: queue.Queue[Any] = queue.Queue(maxsize=backlog)
         self._lock = threading.Lock()  # the assembler and the counters below
@@ -89,6 +95,7 @@ class FusionService:
         self._started = time.monotonic()
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
+        self._guards: dict[str, GuardedSubscriber] = {}
         self._queries: QueryWorker | None = None
         self._publisher: Any = None
         self._watcher: PresenceWatcher | None = None
@@ -155,7 +162,11 @@ class FusionService:
         for name, source in self._sources.items():
             assert source is not None
             callback = self._sample_callback(name, source)
-            self._declared.append(session.declare_subscriber(source.channel.wildcard(), callback))
+            # Within budget only: a flooding key is shut out at the router (swarm.wire.guard).
+            self._guards[name] = GuardedSubscriber(
+                session, source.channel.wildcard(), callback, self.budgets, self.rejects
+            )
+            self._declared.append(self._guards[name])
         self._token = declare_presence(session, ROLE, self.process_id)
         if self._resume_t is not None:
             try:
@@ -268,6 +279,11 @@ class FusionService:
         if process.role not in self._sources:
             return
         source = f"{process.role}/{process.id}"
+        guard = self._guards.get(process.role)
+        if joined and guard is not None:  # a live sensor is subscribed to even mid-flood
+            channel = self._sources[process.role]
+            assert channel is not None
+            guard.allow(channel.channel.key(id=process.id))
         with self._live_lock:
             (self._live.add if joined else self._live.discard)(source)
             self._seen.add(source)

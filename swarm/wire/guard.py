@@ -1,0 +1,198 @@
+"""A wildcard subscription that shuts a flooding sender out at the router.
+
+Refusing a flood in the subscriber's callback is not enough: measured on loopback, a
+Python callback that does nothing takes 100-150k samples a second, and a single client
+puts more than that, so the link to the subscriber fills and the router drops the honest
+senders' samples with the garbage. So ``GuardedSubscriber`` checks each sample against
+per-key budgets (swarm.wire.budgets) and, once a key keeps flooding, trades its wildcard
+subscription for one subscription per key it has heard within budget (or was told of,
+``allow``), leaving the flooder's key out: the router then drops the flood before it
+reaches this session. After a penalty (doubling for each new offence, up to a bound) the
+key is let in again. ``SubscriptionPlan`` is the zenoh-free decision.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+from swarm.wire.budgets import SourceBudgets
+
+log = logging.getLogger(__name__)
+
+__all__ = ["GuardedSubscriber", "SubscriptionPlan"]
+
+BOX_AFTER = 100
+"""Refusals of one key, with nothing of it admitted in between, that shut it out."""
+PENALTY_S = 5.0
+MAX_PENALTY_S = 60.0
+MAX_KEYS = 1024
+
+
+class SubscriptionPlan:
+    """Which subscriptions to hold: the wildcard while no key is shut out, else one per
+    known key that is not. Not thread-safe (GuardedSubscriber holds the lock)."""
+
+    def __init__(
+        self,
+        wildcard: str,
+        *,
+        box_after: int = BOX_AFTER,
+        penalty: float = PENALTY_S,
+        max_penalty: float = MAX_PENALTY_S,
+        max_keys: int = MAX_KEYS,
+    ):
+        self.wildcard = wildcard
+        self.box_after, self.penalty, self.max_penalty = box_after, penalty, max_penalty
+        self.max_keys = max_keys
+        self.known: set[str] = set()
+        self.boxed: dict[str, float] = {}  # key -> shut out until (clock time)
+        self._offences: Counter[str] = Counter()
+        self._refused_run: Counter[str] = Counter()  # refusals since the last admission
+
+    def heard(self, key: str) -> bool:
+        """``key`` sent within budget (or presence named it); True if the plan changed."""
+        self._refused_run.pop(key, None)
+        if key in self.known or len(self.known) >= self.max_keys:
+            return False
+        self.known.add(key)
+        return bool(self.boxed) and key not in self.boxed
+
+    def refused(self, key: str, now: float) -> float | None:
+        """One refusal of ``key``; the penalty in seconds if that shuts it out now."""
+        if key in self.boxed:
+            return None
+        self._refused_run[key] += 1
+        if self._refused_run[key] < self.box_after:
+            return None
+        del self._refused_run[key]
+        penalty = min(self.max_penalty, self.penalty * 2 ** self._offences[key])
+        self._offences[key] += 1
+        self.boxed[key] = now + penalty
+        self.known.discard(key)
+        return penalty
+
+    def expire(self, now: float) -> list[str]:
+        """Let in again the keys whose penalty is over; the keys let in."""
+        done = [key for key, until in self.boxed.items() if until <= now]
+        for key in done:
+            del self.boxed[key]
+        return done
+
+    def next_expiry(self) -> float | None:
+        return min(self.boxed.values(), default=None)
+
+    def wanted(self) -> frozenset[str]:
+        if not self.boxed:
+            return frozenset((self.wildcard,))
+        return frozenset(self.known - self.boxed.keys())
+
+
+class GuardedSubscriber:
+    """``session.declare_subscriber(wildcard, callback)`` with per-key budgets.
+
+    ``callback(sample)`` gets only samples within budget; a refused one goes to
+    ``on_refused(reason, key)`` (count it: swarm.wire.rejects). Subscriptions are changed on
+    a thread of its own, never in a zenoh callback. While switching, a sample may come
+    twice (both subscriptions held for a moment, so none is lost): receivers drop
+    duplicates anyway.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        wildcard: str,
+        callback: Callable[[Any], None],
+        budgets: SourceBudgets,
+        on_refused: Callable[[str, str], None],
+        *,
+        plan: SubscriptionPlan | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.session, self.wildcard = session, wildcard
+        self._callback, self._budgets, self._on_refused = callback, budgets, on_refused
+        self._plan = plan or SubscriptionPlan(wildcard)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._dirty = False
+        self._closing = False
+        self._subscribers: dict[str, Any] = {}
+        self.shut_out = 0  # times a key was shut out
+        self._declare(self._plan.wanted())
+        self._thread = threading.Thread(target=self._loop, name=f"guard {wildcard}", daemon=True)
+        self._thread.start()
+
+    def allow(self, key: str) -> None:
+        """``key`` belongs to a known sender (a presence token): subscribe to it even while
+        the wildcard is traded away."""
+        with self._lock:
+            if self._plan.heard(key):
+                self._dirty = True
+                self._wake.notify()
+
+    def _on_sample(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        reason = self._budgets.admit(key, len(sample.payload))
+        if reason is None:
+            with self._lock:
+                if self._plan.heard(key):
+                    self._dirty = True
+                    self._wake.notify()
+            self._callback(sample)
+            return
+        self._on_refused(reason, key)
+        with self._lock:
+            penalty = self._plan.refused(key, self._clock())
+            if penalty is None:
+                return
+            self.shut_out += 1
+            self._dirty = True
+            self._wake.notify()
+        log.warning("%s floods (%s): shut out for %g s", key, reason, penalty)
+
+    def _declare(self, keys: frozenset[str]) -> None:
+        for key in sorted(keys - self._subscribers.keys()):
+            try:
+                self._subscribers[key] = self.session.declare_subscriber(key, self._on_sample)
+            except Exception as exc:  # the session may be closing
+                log.debug("subscribing to %s: %s", key, exc)
+
+    def _undeclare(self, keys: set[str]) -> None:
+        for key in sorted(keys):
+            subscriber = self._subscribers.pop(key)
+            try:
+                subscriber.undeclare()
+            except Exception as exc:  # the session may be closing
+                log.debug("unsubscribing from %s: %s", key, exc)
+
+    def _loop(self) -> None:
+        while True:
+            with self._lock:
+                expiry = self._plan.next_expiry()
+                timeout = None if expiry is None else max(0.0, expiry - self._clock())
+                self._wake.wait_for(lambda: self._dirty or self._closing, timeout)
+                if self._closing:
+                    return
+                self._dirty = False
+                for key in self._plan.expire(self._clock()):
+                    log.info("%s let in again", key)
+                wanted = self._plan.wanted()
+            # New subscriptions first, then the old ones go: nothing in between is lost.
+            self._declare(wanted)
+            self._undeclare(set(self._subscribers) - wanted)
+
+    def close(self) -> None:
+        """Stop the thread and undeclare every subscription."""
+        with self._lock:
+            self._closing = True
+            self._wake.notify()
+        self._thread.join(timeout=10.0)
+        self._undeclare(set(self._subscribers))
+
+    def undeclare(self) -> None:  # so that swarm.wire.session.undeclare takes it
+        self.close()

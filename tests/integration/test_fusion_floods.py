@@ -1,0 +1,126 @@
+"""The fusion under a hostile world: one client flooding garbage on its own key, many fake
+presence tokens, large queries. Real processes over loopback (router, world, two
+observers, the fusion, a flooder of tests/support/flood.py); each attack is bounded in
+time and count. The fusion must keep at least 95% of its updates during the attack and
+its p95 latency under twice the quiet p95 measured in the same run.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from support import REPO_ROOT, swarm_command
+from support.resilience import TIMEOUT
+
+from swarm.wire import keys, schemas
+
+pytestmark = pytest.mark.integration
+
+RATE, DT = 20.0, 0.1
+QUIET_STEPS = 80  # 4 s of quiet world (the first second is left out: start-up)
+ATTACK_S = 6.0  # then this long under attack
+STEPS = QUIET_STEPS + int(ATTACK_S * RATE) + 10
+FLOODER = REPO_ROOT / "tests" / "support" / "flood.py"
+# A latency floor: on an idle run p95 can be a few ms, and twice a few ms is noise.
+LATENCY_FLOOR_S = 0.05
+
+
+class Latencies:
+    """Every CoherentSets received: world time -> (receive time - newest source stamp)."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.by_t: dict[float, float] = {}
+
+    def on_sample(self, sample) -> None:
+        received = time.time()
+        sets = schemas.CoherentSets.from_bytes(sample.payload.to_bytes())
+        with self.cond:
+            self.by_t[round(sets.t, 6)] = received - max(sets.source_stamps.values())
+            self.cond.notify_all()
+
+    def wait_for_t(self, t: float, timeout: float = TIMEOUT) -> None:
+        with self.cond:
+            assert self.cond.wait_for(lambda: any(k >= t for k in self.by_t), timeout), (
+                f"no sets at t >= {t} within {timeout} s; {len(self.by_t)} so far"
+            )
+
+    def newest(self) -> float:
+        with self.cond:
+            return max(self.by_t, default=0.0)
+
+    def window(self, after: float, until: float) -> list[float]:
+        with self.cond:
+            return [lat for t, lat in self.by_t.items() if after < t <= until]
+
+
+def world_times(after: float, until: float) -> int:
+    """How many world times step * DT fall in (after, until]."""
+    return sum(1 for step in range(STEPS + 1) if after < round(step * DT, 6) <= until)
+
+
+def run_attack(router, start_process, open_client, tmp_path, attack: list[str], fusion_args=()):
+    """A quiet phase, then ``attack`` (flood.py's arguments after the endpoint): the
+    (quiet, attacked) windows as (expected updates, latencies), and the fusion's output."""
+    connect = ("-e", router.endpoint, "--no-shm")
+    latencies = Latencies()
+    open_client(router.endpoint).declare_subscriber(keys.FUSION_SETS_KEY, latencies.on_sample)
+    fusion = start_process(
+        swarm_command("fusion", *connect, *fusion_args), ready="fusion ready", timeout=TIMEOUT,
+        name="fusion",
+    )  # fmt: skip
+    for name, fov in (("o1", ("0", "1.2", "0", "1")), ("o2", ("0.8", "2", "0", "1"))):
+        start_process(
+            swarm_command("observer", *connect, "--id", name, "--fov", *fov),
+            ready=f"observer {name} ready", timeout=TIMEOUT, name=name,
+        )  # fmt: skip
+    fusion.wait_for_lines(["observer o1 joined", "observer o2 joined"], TIMEOUT)
+    world = start_process(
+        swarm_command(
+            "world", *connect, "--flow", "double_gyre", "--particles", "150", "--dt", str(DT),
+            "--rate", str(RATE), "--steps", str(STEPS),
+        ),
+        ready="world ready", timeout=TIMEOUT, name="world",
+    )  # fmt: skip
+    latencies.wait_for_t(QUIET_STEPS * DT)
+    flooder = start_process(
+        [sys.executable, str(FLOODER), router.endpoint, *attack, "--seconds", str(ATTACK_S)],
+        ready="flood ready", timeout=TIMEOUT, name="flooder",
+    )  # fmt: skip
+    attack_from = latencies.newest() + 0.5  # the attack is on for every time after this
+    done = flooder.wait_for_line(r"flood done: (\d+) in ([\d.]+) s", TIMEOUT + ATTACK_S)
+    attack_until = latencies.newest()
+    assert flooder.wait() == 0
+    world.wait_for_line("world done", TIMEOUT)
+    time.sleep(1.0)  # the last sets on their way (only the windows above are scored)
+    quiet = (world_times(1.0, attack_from - 0.5), latencies.window(1.0, attack_from - 0.5))
+    attacked = (world_times(attack_from, attack_until), latencies.window(attack_from, attack_until))
+    print(f"attack {attack}: {done.group(0)}; t in ({attack_from:g}, {attack_until:g}]")
+    return quiet, attacked, fusion
+
+
+def check_held(quiet, attacked) -> None:
+    (q_expected, q_lat), (a_expected, a_lat) = quiet, attacked
+    assert a_expected >= 40, f"the attack covered only {a_expected} world times"
+    q_p95, a_p95 = np.percentile(q_lat, 95), np.percentile(a_lat, 95)
+    print(
+        f"quiet: {len(q_lat)}/{q_expected} updates, p95 {q_p95 * 1e3:.0f} ms; "
+        f"attacked: {len(a_lat)}/{a_expected} updates, p95 {a_p95 * 1e3:.0f} ms"
+    )
+    assert len(a_lat) >= 0.95 * a_expected, (len(a_lat), a_expected)
+    assert a_p95 < 2 * max(q_p95, LATENCY_FLOOR_S), (q_p95, a_p95)
+
+
+def test_a_garbage_flood_on_its_own_key_leaves_the_fusion_its_updates(
+    router, start_process, open_client, tmp_path
+):
+    key = keys.observations_key("evil")
+    quiet, attacked, fusion = run_attack(
+        router, start_process, open_client, tmp_path, ["put", key, "--count", "20000000"]
+    )
+    check_held(quiet, attacked)
+    assert fusion.stop() == 0
