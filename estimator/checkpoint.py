@@ -14,6 +14,7 @@ import json
 import math
 import os
 import struct
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -25,13 +26,14 @@ import numpy as np
 
 from estimator.assembly import SnapshotAssembler
 from estimator.online import STATE_VERSION, OnlineCoherentSets, plain_params
-from swarm.wire.schemas import CoherentSets, SchemaError
+from swarm.wire.schemas import MAX_TIME, CoherentSets, SchemaError
 
 __all__ = [
     "FORMAT_VERSION",
     "MAGIC",
     "CheckpointError",
     "FusionCheckpoint",
+    "WorldCheck",
     "check_compatible",
     "decode",
     "encode",
@@ -147,6 +149,57 @@ def check_compatible(checkpoint: FusionCheckpoint, estimator: OnlineCoherentSets
         )
 
 
+STALE_AFTER = 10
+"""Live messages after resuming that do not fit the checkpoint (none that does in
+between) before it is refused as another world's."""
+
+
+class WorldCheck:
+    """Does the running world go on from ``checkpoint``? Shown the first live messages
+    after resuming (``see``), it decides: it fits once one message is later than the
+    checkpoint's world time and holds a tracked particle (or is a glider's fix); it does
+    not after ``stale_after`` messages that are all earlier (a restarted world) or hold
+    none of the tracked particles (another world). Thread-safe."""
+
+    def __init__(self, checkpoint: FusionCheckpoint, stale_after: int = STALE_AFTER):
+        self.t, self.tracked = checkpoint.t, checkpoint.tracked_ids
+        self.stale_after = stale_after
+        self.problem: str | None = None
+        self.decided = False
+        self._misfits = 0
+        self._newest = -math.inf
+        self._foreign = 0
+        self._lock = threading.Lock()
+
+    def see(self, t: float, ids: np.ndarray | None) -> str | None:
+        """One live message (its world time, its particle ids or None); the problem if
+        this message decided that the world is not the checkpoint's, else None."""
+        foreign = ids is not None and not np.isin(ids, self.tracked).any()
+        with self._lock:
+            if self.decided:
+                return None
+            if t > self.t and not foreign:
+                self.decided = True
+                return None
+            self._misfits += 1
+            self._newest = max(self._newest, t)
+            self._foreign += foreign
+            if self._misfits < self.stale_after:
+                return None
+            self.decided = True
+            if self._foreign == self._misfits:
+                self.problem = (
+                    f"none of the {self.tracked.size} particles it tracks is in the running "
+                    f"world's last {self._misfits} messages: it belongs to another world"
+                )
+            else:
+                self.problem = (
+                    f"saved at world time t={self.t:g}, but the running world is at "
+                    f"t={self._newest:g}: it belongs to an earlier run (the world restarted?)"
+                )
+            return self.problem
+
+
 # --------------------------------------------------------------------------------------
 # Bytes.
 
@@ -218,10 +271,12 @@ class _Fields:
             raise self.fail(key, f"must be a non-negative integer, got {value!r:.40}")
         return value
 
-    def float(self, key: str) -> float:
+    def float(self, key: str, limit: float | None = None) -> float:
         value = self._get(key)
         if type(value) not in (int, float) or not math.isfinite(value):
             raise self.fail(key, f"must be a finite number, got {value!r:.40}")
+        if limit is not None and abs(value) > limit:
+            raise self.fail(key, f"must be within +-{limit:g}, got {value!r:.40}")
         return float(value)
 
     def str(self, key: str) -> str:
@@ -351,7 +406,7 @@ def _from_state(state: object, where: object) -> FusionCheckpoint:
             raise top.fail("latest", f"is not a CoherentSets: {exc}") from None
     return FusionCheckpoint(
         estimator=estimator,
-        t=top.float("t"),
+        t=top.float("t", limit=MAX_TIME),  # a world time, as the schemas bound it
         tracked_ids=tracked,
         index=top.int("index"),
         fused=top.int("fused"),

@@ -1,8 +1,8 @@
 """The estimator side of the fusion service, without zenoh: snapshots in, CoherentSets out.
 
 The service (estimator.services.fusion) feeds each snapshot its assembler releases to
-``Fuser.fuse`` and publishes what comes back; queries read ``Fuser.query`` under the same
-lock, so a reply never sees a half-updated estimator.
+``Fuser.fuse`` and publishes what comes back; queries read ``Fuser.query``, which answers
+from the last published sets (estimator.published) without the estimator's lock.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from sklearn.base import clone
 from estimator.assembly import Snapshot
 from estimator.checkpoint import FusionCheckpoint
 from estimator.online import OnlineCoherentSets
+from estimator.published import Published
 from swarm.wire.schemas import CoherentSets, SetsReply
 
 UPDATE_HISTORY = 100_000  # update times kept for the percentiles
@@ -41,7 +42,8 @@ def summarise_ms(values: Iterable[float]) -> dict[str, float | int | None]:
 class Fuser:
     """The estimator side of the service, without zenoh: snapshots in, CoherentSets out.
 
-    ``fuse`` and ``query`` share a lock, so a query never sees a half-updated estimator.
+    ``query`` answers from the last published sets and the estimator frozen with them
+    (estimator.published), never waiting for an update.
     A new reference (tracking was reset) starts a fresh clone of the estimator.
     """
 
@@ -49,6 +51,7 @@ class Fuser:
         self.estimator = estimator
         self._lock = threading.Lock()
         self._latest: CoherentSets | None = None
+        self._published = Published()  # replaced whole, read without the lock
         self.update_ms: deque[float] = deque(maxlen=UPDATE_HISTORY)
         self.max_update_ms = 0.0
         self.fused = 0  # snapshots absorbed, references included
@@ -72,6 +75,7 @@ class Fuser:
                 fresh = clone(self.estimator)
                 fresh.partial_fit(snapshot.positions)
                 self.estimator, self._latest = fresh, None
+                self._published = Published()
                 self.fused += 1
                 return None
             est = self.estimator
@@ -93,6 +97,7 @@ class Fuser:
                 positions=snapshot.positions,
             )
             self._latest = sets
+            self._published = Published.of(sets, est)
             return sets
 
     def checkpoint(self, snapshot: Snapshot) -> FusionCheckpoint:
@@ -116,14 +121,12 @@ class Fuser:
         with self._lock:
             self.estimator = estimator
             self._latest = checkpoint.latest
+            self._published = Published.of(checkpoint.latest, estimator)
             self.fused = checkpoint.fused
 
     def query(self, points: np.ndarray | None) -> SetsReply:
         """The latest sets, and the labels of ``points`` if given (and there are sets)."""
-        with self._lock:
-            if self._latest is None or points is None:
-                return SetsReply(self._latest)
-            return SetsReply(self._latest, self.estimator.predict(points))
+        return self._published.answer(points)
 
     def update_summary(self) -> dict[str, float | int | None]:
         with self._lock:

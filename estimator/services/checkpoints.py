@@ -36,6 +36,8 @@ class CheckpointWriter:
         self.superseded = 0
         self.last_t: float | None = None
         self.last_bytes = 0
+        self.final_failed = False  # the write at close failed: the state at exit is lost
+        self._final: FusionCheckpoint | None = None
         self.write_ms: deque[float] = deque(maxlen=UPDATE_HISTORY)
         self._cond = threading.Condition()
         self._pending: FusionCheckpoint | None = None
@@ -56,6 +58,7 @@ class CheckpointWriter:
     def close(self, final: FusionCheckpoint | None = None) -> None:
         """Write ``final`` (if given) or what is waiting, then stop the thread."""
         if final is not None:
+            self._final = final
             self.offer(final)
         with self._cond:
             self._stopping = True
@@ -79,7 +82,13 @@ class CheckpointWriter:
             size = save_checkpoint(self.path, checkpoint)
         except Exception as exc:  # a full disk must not stop the fusion
             self.failed += 1
-            if self.failed <= 5 or self.failed % 100 == 0:
+            if checkpoint is self._final:  # always said: the state at exit is lost
+                self.final_failed = True
+                log.error(
+                    "cannot write the last checkpoint %s at exit (t=%g): %s",
+                    self.path, checkpoint.t, exc,
+                )  # fmt: skip
+            elif self.failed <= 5 or self.failed % 100 == 0:
                 log.error(
                     "cannot write checkpoint %s (%d failures): %s", self.path, self.failed, exc
                 )

@@ -25,11 +25,12 @@ from estimator.assembly import (
     decode_source,
     time_key,
 )
-from estimator.checkpoint import FusionCheckpoint, restore_assembler
+from estimator.checkpoint import FusionCheckpoint, WorldCheck, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
-from estimator.services.limits import message_budgets
+from estimator.services.limits import QUERIERS, message_budgets
+from estimator.services.limits import query_budgets as query_budgets_
 from estimator.services.resume import Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
 from swarm.wire.budgets import SourceBudgets
@@ -72,6 +73,8 @@ class FusionService:
         history_wait: float = 2.0,
         history_timeout: float = 10.0,
         budgets: SourceBudgets | None = None,
+        query_budgets: SourceBudgets | None = None,
+        stop: threading.Event | None = None,
     ):
         self.session = session
         self.fuser = fuser
@@ -83,6 +86,7 @@ class FusionService:
         self._sources = {r.name: r.source for r in roles.sources()}
         # Per-sender budgets, checked before a sample is decoded (docs/fusion.md).
         self.budgets = budgets if budgets is not None else message_budgets()
+        self.query_budgets = query_budgets if query_budgets is not None else query_budgets_()
         self._inbox: queue.Queue[Any] = queue.Queue(maxsize=inbox_size)
         self._work: queue.Queue[Any] = queue.Queue(maxsize=backlog)
         self._lock = threading.Lock()  # the assembler and the counters below
@@ -116,6 +120,11 @@ class FusionService:
         self._resume: dict[str, Any] | None = None
         self._heard_cond = threading.Condition()
         self._heard: set[str] | None = None  # sources heard live, while catching up
+        # Resuming: whether the live world goes on from the checkpoint; if it does not,
+        # the problem is kept here and ``stop`` is set (the command exits 1).
+        self._world_check: WorldCheck | None = None
+        self.checkpoint_problem: str | None = None
+        self._stop = stop
 
     # ------------------------------------------------------------------ resuming
 
@@ -128,6 +137,7 @@ class FusionService:
         restore_assembler(self.assembler, checkpoint)
         self._fused_generation = self.assembler.generation
         self._resume_t = checkpoint.t
+        self._world_check = WorldCheck(checkpoint)
         self._catching_up.set()
         self._resume = {
             "from_t": checkpoint.t,
@@ -234,7 +244,8 @@ class FusionService:
             self._queries.close(b"fusion stopping")
         if self.checkpoints is not None:
             final = None
-            if self._since_checkpoint and self._last_fused is not None:
+            mismatched = self.checkpoint_problem is not None  # keep the file as it was
+            if self._since_checkpoint and self._last_fused is not None and not mismatched:
                 try:
                     final = self.fuser.checkpoint(self._last_fused)
                 except ValueError as exc:
@@ -257,6 +268,9 @@ class FusionService:
             except Exception as exc:  # a gap in the checks: still a refusal, never a crash
                 self.rejects("internal", f"{key}: {type(exc).__name__}: {exc}")
                 return
+            check = self._world_check
+            if check is not None and not check.decided:
+                self._check_world(check, message)
             if self._heard is not None:  # catching up: note who has been heard live
                 with self._heard_cond:
                     if self._heard is not None:
@@ -268,6 +282,14 @@ class FusionService:
                 self.rejects("inbox_full", f"{key}: the assembler is {self._inbox.maxsize} behind")
 
         return on_sample
+
+    def _check_world(self, check: WorldCheck, message: Any) -> None:
+        problem = check.see(message.t, getattr(message, "ids", None))
+        if problem is not None:
+            self.checkpoint_problem = problem
+            log.error("the checkpoint does not fit the running world: %s", problem)
+            if self._stop is not None:
+                self._stop.set()
 
     def _on_join(self, process: Any) -> None:
         self._live_changed(process, joined=True)
@@ -440,6 +462,14 @@ class FusionService:
         data = b"" if payload is None else payload.to_bytes()
         try:
             request = SetsQuery.from_bytes(data) if data else SetsQuery()
+            points = 0 if request.points is None else len(request.points)
+            over = self.query_budgets.admit(QUERIERS, points)
+            if over is not None:  # refused before any labelling work
+                with self._lock:
+                    self._counts["queries_over_budget"] += 1
+                self._query_warnings(over, f"{points} points")
+                query.reply_err(b"fusion busy: query budget spent, ask again later")
+                return
             reply = self.fuser.query(request.points)
         except (SchemaError, ValueError) as exc:
             with self._lock:
@@ -493,7 +523,9 @@ class FusionService:
             "merged_particles": a["merged"],
             "queries": {
                 "answered": counts.get("queries_answered", 0),
-                "refused": counts.get("queries_refused", 0) + busy,
+                "refused": counts.get("queries_refused", 0)
+                + counts.get("queries_over_budget", 0)
+                + busy,
             },
             "sources": {"live": live, "seen": seen},
             "open_times": open_times,

@@ -7,10 +7,13 @@ import argparse
 import logging
 import math
 import os
+import time
 from pathlib import Path
 
+import zenoh
+
 from estimator.assembly import REFERENCE_PATIENCE, SnapshotAssembler
-from estimator.checkpoint import CheckpointError, check_compatible
+from estimator.checkpoint import CheckpointError, FusionCheckpoint, check_compatible
 from estimator.checkpoint import load as load_checkpoint
 from estimator.checks import positive_int, positive_number
 from estimator.fuser import Fuser
@@ -18,8 +21,10 @@ from estimator.kernels import KERNELS
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
 from estimator.services.fusion import FusionService
+from estimator.services.limits import add_limit_arguments, limits_from_args
 from estimator.solvers import SOLVERS
 from swarm.wire import keys
+from swarm.wire.budgets import SourceBudgets
 from swarm.wire.config import ConfigError, add_zenoh_arguments, zenoh_config
 from swarm.wire.jsonio import write_json
 from swarm.wire.session import (
@@ -109,6 +114,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "resume from it and replay the sensors' history after it",
     )
     ck.add_argument(
+        "--fresh",
+        action="store_true",
+        help="a checkpoint that cannot be resumed (damaged, of other flags, or of another "
+        "world than the running one) is set aside as FILE.stale-<time> and the service "
+        "starts afresh, instead of exiting 1",
+    )
+    ck.add_argument(
         "--checkpoint-every",
         type=int,
         default=10,
@@ -124,6 +136,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="on resuming, wait at most S s to hear every live sensor before asking for "
         "their history (default 2)",
     )
+    add_limit_arguments(parser)
     parser.add_argument("--stats", type=Path, metavar="FILE.json", help="write counters at exit")
     parser.add_argument(
         "--status-every", type=float, default=5.0, help="seconds between status lines (5)"
@@ -155,16 +168,35 @@ def check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"--stats: cannot write into {str(folder)!r}")
 
 
+def set_aside(path: Path) -> Path:
+    """Rename a checkpoint that will not be resumed to ``<name>.stale-<unix time>`` beside
+    it (kept for a post-mortem, never overwritten)."""
+    aside = path.with_name(f"{path.name}.stale-{int(time.time())}")
+    path.replace(aside)
+    return aside
+
+
+def refuse_checkpoint(args: argparse.Namespace, problem: str) -> bool:
+    """A checkpoint that will not be resumed: True (set aside, start afresh) with
+    ``--fresh``, else False after one line saying what to do."""
+    if not args.fresh:
+        log.error("%s; not resuming from it (start with --fresh to set it aside)", problem)
+        return False
+    try:
+        aside = set_aside(args.checkpoint)
+    except OSError as exc:
+        log.error("%s; cannot set it aside: %s", problem, exc.strerror or exc)
+        return False
+    log.warning("%s; set aside as %s, starting afresh (--fresh)", problem, aside)
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         keys.validate_id(args.id, "--id")
         check_args(args)
-        estimator = make_estimator(args)
-        assembler = SnapshotAssembler(
-            args.window,
-            min_observed=args.min_observed,
-            reference_patience=args.reference_patience,
-        )
+        make_estimator(args)
+        budgets = limits_from_args(args)
         conf = zenoh_config(args)
     except (ValueError, ConfigError) as exc:  # KeyExprError is a ValueError
         log.error("%s", exc)
@@ -173,57 +205,85 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint is not None and args.checkpoint.exists():
         try:
             checkpoint = load_checkpoint(args.checkpoint)
-            check_compatible(checkpoint, estimator, args.checkpoint)
+            check_compatible(checkpoint, make_estimator(args), args.checkpoint)
             resume = checkpoint, checkpoint.build_estimator(args.checkpoint)
         except CheckpointError as exc:
-            log.error("%s; not resuming from it (move it away to start afresh)", exc)
-            return 1
-        log.info(
-            "resuming from checkpoint %s: t=%g, %d snapshots fused, %d particles tracked",
-            args.checkpoint,
-            checkpoint.t,
-            checkpoint.fused,
-            checkpoint.tracked_ids.size,
-        )
-    fuser = Fuser(estimator)
-    ok = True
-    try:
-        with StopSignal() as stop, open_session(conf) as session:
-            writer = None
-            if args.checkpoint is not None:
-                writer = CheckpointWriter(args.checkpoint, args.checkpoint_every)
-            service = FusionService(
-                session,
-                fuser,
-                assembler,
-                process_id=args.id,
-                checkpoints=writer,
-                history_wait=args.history_wait,
+            if not refuse_checkpoint(args, str(exc)):
+                return 1
+        else:
+            log.info(
+                "resuming from checkpoint %s: t=%g, %d snapshots fused, %d particles tracked",
+                args.checkpoint,
+                checkpoint.t,
+                checkpoint.fused,
+                checkpoint.tracked_ids.size,
             )
-            if resume is not None:
-                service.resume_from(*resume)
-            try:
-                service.start()
-                log.info(
-                    "fusion ready (id %s, %d sets, window %d, min observed %d)",
-                    args.id,
-                    args.n_sets,
-                    args.window,
-                    args.min_observed,
-                )
-                run_until_signal(StatusLogger(service, log), period=args.status_every, stop=stop)
-            finally:
-                service.close()
-                stats = service.stats()
-                log.info("%s", service.status_line())
-                if args.stats is not None:
-                    try:
-                        write_json(args.stats, stats, sort_keys=True)
-                    except OSError as exc:
-                        log.error("cannot write --stats %s: %s", args.stats, exc)
-                        ok = False
+    try:
+        code, problem = serve(args, conf, budgets, resume)
+        if problem is not None:  # the running world is not the checkpoint's
+            if not refuse_checkpoint(args, f"checkpoint {args.checkpoint}: {problem}"):
+                return 1
+            code, _ = serve(args, conf, limits_from_args(args), None)
     except SessionError as exc:
         log.error("%s", exc)
         return 1
     log.info("fusion stopped")
-    return 0 if ok else 1
+    return code
+
+
+def serve(
+    args: argparse.Namespace,
+    conf: zenoh.Config,
+    budgets: tuple[SourceBudgets, SourceBudgets],
+    resume: tuple[FusionCheckpoint, OnlineCoherentSets] | None,
+) -> tuple[int, str | None]:
+    """Run the service until a signal (or until the running world turns out not to be the
+    checkpoint's): (exit code, that problem or None)."""
+    estimator = make_estimator(args)
+    assembler = SnapshotAssembler(
+        args.window,
+        min_observed=args.min_observed,
+        reference_patience=args.reference_patience,
+    )
+    fuser = Fuser(estimator)
+    ok = True
+    with StopSignal() as stop, open_session(conf) as session:
+        writer = None
+        if args.checkpoint is not None:
+            writer = CheckpointWriter(args.checkpoint, args.checkpoint_every)
+        service = FusionService(
+            session,
+            fuser,
+            assembler,
+            process_id=args.id,
+            checkpoints=writer,
+            history_wait=args.history_wait,
+            budgets=budgets[0],
+            query_budgets=budgets[1],
+            stop=stop.event,
+        )
+        if resume is not None:
+            service.resume_from(*resume)
+        try:
+            service.start()
+            log.info(
+                "fusion ready (id %s, %d sets, window %d, min observed %d)",
+                args.id,
+                args.n_sets,
+                args.window,
+                args.min_observed,
+            )
+            run_until_signal(StatusLogger(service, log), period=args.status_every, stop=stop)
+        finally:
+            service.close()
+            stats = service.stats()
+            log.info("%s", service.status_line())
+            if args.stats is not None:
+                try:
+                    write_json(args.stats, stats, sort_keys=True)
+                except OSError as exc:
+                    log.error("cannot write --stats %s: %s", args.stats, exc)
+                    ok = False
+    if writer is not None and writer.final_failed:
+        ok = False  # the state at exit is lost: the error says why
+    return (0 if ok else 1), service.checkpoint_problem

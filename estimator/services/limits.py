@@ -74,3 +74,7 @@ def limits_from_args(args: argparse.Namespace) -> tuple[SourceBudgets, SourceBud
         message_budgets(args.max_messages, args.max_bytes),
         query_budgets(points=args.max_query_points),
     )
+
+
+QUERIERS = "queries"
+"""The one budget key of queries: a zenoh query does not say who sent it."""

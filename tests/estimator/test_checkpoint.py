@@ -224,6 +224,7 @@ def rewrite(path, change):
         (lambda s: s.pop("t"), "field state.t is missing"),
         (lambda s: s.update(kind="something else"), "field state.kind"),
         (lambda s: s.update(t=float("nan")), "field state.t must be a finite number"),
+        (lambda s: s.update(t=1e300), "field state.t must be within +-1e+12, got 1e+300"),
         (lambda s: s["tracked_ids"].update(shape=[N + 1]), "field state.tracked_ids"),
         (lambda s: s["estimator"]["fitted"]["labels_"].update(dtype="|O"), "labels_ has dtype"),
         (lambda s: s["estimator"].update(rng_state="{"), "rng_state is not JSON"),
@@ -231,7 +232,7 @@ def rewrite(path, change):
         (lambda s: s["estimator"]["params"].update(bogus=1), "parameters do not fit"),
         (lambda s: s.update(latest=b"junk"), "field state.latest is not a CoherentSets"),
     ],
-    ids=["missing", "kind", "nan", "ids", "dtype", "rng", "param", "unknown", "latest"],
+    ids=["missing", "kind", "nan", "huge-t", "ids", "dtype", "rng", "param", "unknown", "latest"],
 )
 def test_content_that_does_not_fit_is_refused(saved, change, pattern):
     rewrite(saved, change)
@@ -314,6 +315,41 @@ def test_a_failing_writer_counts_and_goes_on(gyre, tmp_path):
     writer = CheckpointWriter(tmp_path / "missing-folder" / "w.ckpt", every=1)
     writer.close(capture(fitted(gyre, 2)))
     assert writer.failed == 1 and writer.written == 0
+
+
+def test_the_last_write_at_exit_is_always_logged_when_it_fails(gyre, tmp_path, caplog):
+    writer = CheckpointWriter(tmp_path / "missing-folder" / "w.ckpt", every=1)
+    est = fitted(gyre, 2)
+    for k in range(8):  # failures before it, so many that the writer stops logging each
+        writer.offer(capture(est, t=float(k)))
+        writer._thread.join(timeout=0.2)  # (not stopping: lets the write happen)
+    caplog.clear()
+    writer.close(capture(est, t=9.0))
+    assert "cannot write the last checkpoint" in caplog.text and "t=9" in caplog.text
+    assert writer.final_failed  # and the command exits 1
+
+
+def test_a_world_behind_the_checkpoint_is_another_run(gyre, tmp_path):
+    check = ck.WorldCheck(capture(fitted(gyre, 2), t=4.0), stale_after=3)
+    ids = np.arange(N) * 3  # the tracked ids of capture()
+    assert check.see(0.1, ids) is None and check.see(0.2, ids) is None
+    problem = check.see(0.3, ids)
+    assert problem is not None and "t=4" in problem and "t=0.3" in problem
+    assert check.decided and check.see(0.4, ids) is None  # said once
+
+
+def test_a_world_of_other_particles_is_another_world(gyre):
+    check = ck.WorldCheck(capture(fitted(gyre, 2), t=4.0), stale_after=2)
+    assert check.see(5.0, np.array([1, 2])) is None  # later, but none of them tracked
+    assert "none of the 120 particles" in (check.see(5.1, np.array([4, 5])) or "")
+
+
+def test_a_world_that_goes_on_fits_after_a_lagging_message(gyre):
+    check = ck.WorldCheck(capture(fitted(gyre, 2), t=4.0), stale_after=2)
+    assert check.see(3.9, np.array([3])) is None  # one lagging sensor
+    assert check.see(4.1, None) is None  # a glider's fix, later: the world goes on
+    assert check.decided and check.problem is None
+    assert check.see(0.0, np.array([1])) is None
 
 
 def observation(observer, t, ids, positions):

@@ -1,0 +1,39 @@
+"""What the fusion last published, frozen for its queries.
+
+A query is answered from the last published sets and the estimator as it was when they
+were made, never from the estimator being updated: ``Published`` holds the sets and a
+shallow copy of the estimator (an update replaces the estimator's arrays, it never writes
+into them, so the copy keeps the arrays of that update). Reading it needs no lock, so a
+flood of large queries cannot hold the estimator up.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.online import OnlineCoherentSets
+from swarm.wire.schemas import CoherentSets, SetsReply
+
+
+@dataclass(frozen=True, eq=False)
+class Published:
+    """The sets last published (None before the first) and the estimator that made them."""
+
+    sets: CoherentSets | None = None
+    model: OnlineCoherentSets | None = None
+
+    @classmethod
+    def of(cls, sets: CoherentSets | None, estimator: OnlineCoherentSets) -> Published:
+        """Freeze ``estimator`` as it is now, beside ``sets`` (call between two updates)."""
+        if sets is None:
+            return cls()
+        return cls(sets, copy.copy(estimator))
+
+    def answer(self, points: np.ndarray | None) -> SetsReply:
+        """The sets, and the labels of ``points`` if given (and there are sets)."""
+        if self.sets is None or self.model is None or points is None:
+            return SetsReply(self.sets)
+        return SetsReply(self.sets, self.model.predict(points))
