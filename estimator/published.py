@@ -4,7 +4,8 @@ A query is answered from the last published sets and the estimator as it was whe
 were made, never from the estimator being updated: ``Published`` holds the sets and a
 shallow copy of the estimator (an update replaces the estimator's arrays, it never writes
 into them, so the copy keeps the arrays of that update). Reading it needs no lock, so a
-flood of large queries cannot hold the estimator up.
+flood of large queries cannot hold the estimator up (their number of points is budgeted:
+estimator.services.limits).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import copy
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from estimator.online import OnlineCoherentSets
 from swarm.wire.schemas import CoherentSets, SetsReply
@@ -36,4 +38,6 @@ class Published:
         """The sets, and the labels of ``points`` if given (and there are sets)."""
         if self.sets is None or self.model is None or points is None:
             return SetsReply(self.sets)
-        return SetsReply(self.sets, self.model.predict(points))
+        # As the estimator's updates: spinning BLAS threads would take the other core.
+        with threadpool_limits(self.model.blas_threads, user_api="blas"):
+            return SetsReply(self.sets, self.model.predict(points))

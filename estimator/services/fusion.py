@@ -29,7 +29,7 @@ from estimator.checkpoint import FusionCheckpoint, WorldCheck, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
-from estimator.services.limits import QUERIERS, message_budgets
+from estimator.services.limits import QUERIERS, QUERY_POINT_BYTES, message_budgets
 from estimator.services.limits import query_budgets as query_budgets_
 from estimator.services.resume import Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
@@ -167,6 +167,7 @@ class FusionService:
         self._queries = QueryWorker(
             session, keys.FUSION_QUERY_KEY, self._answer, max_waiting=256,
             busy=b"fusion busy: too many queries waiting", name="fusion queries",
+            admit=self._admit_query,
         )  # fmt: skip
         self._watcher = PresenceWatcher(session, on_join=self._on_join, on_leave=self._on_leave)
         for name, source in self._sources.items():
@@ -457,19 +458,22 @@ class FusionService:
             return
         self._since_checkpoint = 0
 
+    def _admit_query(self, query: Any) -> bytes | None:
+        """In the zenoh callback: the query budget, on the points its size can hold (8-byte
+        coordinates), before anything is copied or decoded."""
+        payload = query.payload
+        points = 0 if payload is None else len(payload) // QUERY_POINT_BYTES
+        over = self.query_budgets.admit(QUERIERS, points)
+        if over is None:
+            return None
+        self._query_warnings(over, f"a query of up to {points} points")
+        return b"fusion busy: query budget spent, ask again later"
+
     def _answer(self, query: Any) -> None:
         payload = query.payload
         data = b"" if payload is None else payload.to_bytes()
         try:
             request = SetsQuery.from_bytes(data) if data else SetsQuery()
-            points = 0 if request.points is None else len(request.points)
-            over = self.query_budgets.admit(QUERIERS, points)
-            if over is not None:  # refused before any labelling work
-                with self._lock:
-                    self._counts["queries_over_budget"] += 1
-                self._query_warnings(over, f"{points} points")
-                query.reply_err(b"fusion busy: query budget spent, ask again later")
-                return
             reply = self.fuser.query(request.points)
         except (SchemaError, ValueError) as exc:
             with self._lock:
@@ -497,7 +501,7 @@ class FusionService:
         with self._live_lock:
             live, seen = sorted(self._live), sorted(self._seen)
         rejected = self.rejects.counts
-        busy = 0 if self._queries is None else self._queries.refused
+        busy = 0 if self._queries is None else self._queries.refused + self._queries.over_budget
         return {
             "id": self.process_id,
             "uptime_s": round(time.monotonic() - self._started, 3),
@@ -523,9 +527,7 @@ class FusionService:
             "merged_particles": a["merged"],
             "queries": {
                 "answered": counts.get("queries_answered", 0),
-                "refused": counts.get("queries_refused", 0)
-                + counts.get("queries_over_budget", 0)
-                + busy,
+                "refused": counts.get("queries_refused", 0) + busy,
             },
             "sources": {"live": live, "seen": seen},
             "open_times": open_times,

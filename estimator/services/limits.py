@@ -12,13 +12,16 @@ from __future__ import annotations
 import argparse
 
 from swarm.wire.budgets import Budget, SourceBudgets
+from swarm.wire.schemas import MAX_QUERY_POINTS
 
 MESSAGES_PER_S = 200.0
 """Messages a second from one sender's key (bursts of BURST_S worth)."""
 BYTES_PER_S = 32 * 1024**2
 """Bytes a second from one sender's key."""
-QUERY_POINTS_PER_S = 200_000.0
-"""Points to label a second, over all queriers (a query does not say who sent it)."""
+QUERY_POINTS_PER_S = 25_000.0
+"""Points to label a second, over all queriers (a query does not say who sent it). Labelling
+costs 2-7 us a point here (100 landmarks), so this is 5-20% of a core; the burst admits one
+query of the schema's largest size (MAX_QUERY_POINTS) every few seconds."""
 QUERIES_PER_S = 200.0
 """Queries a second, over all queriers."""
 BURST_S = 2.0
@@ -42,7 +45,7 @@ def query_budgets(
     """The budgets of the queries: queries and points to label."""
     return SourceBudgets(
         Budget.per_second(queries, BURST_S),
-        Budget.per_second(points, BURST_S),
+        Budget(points, max(points * BURST_S, MAX_QUERY_POINTS)),
         what="points",
         max_sources=MAX_SOURCES,
     )
@@ -76,5 +79,7 @@ def limits_from_args(args: argparse.Namespace) -> tuple[SourceBudgets, SourceBud
     )
 
 
+QUERY_POINT_BYTES = 16
+"""Bytes of one query point on the wire (two float64): a query's size bounds its points."""
 QUERIERS = "queries"
 """The one budget key of queries: a zenoh query does not say who sent it."""

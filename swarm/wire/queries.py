@@ -2,8 +2,9 @@
 
 A zenoh callback must not do long work (it stalls the session), so ``QueryWorker``'s
 callback only queues the query; one worker thread answers them in order. When
-``max_waiting`` queries wait already, a new one is refused at once with an error reply;
-at close, the queries still waiting are refused too. Every query is finalised, so no
+``max_waiting`` queries wait already, or ``admit`` refuses it (a budget, checked before
+anything is decoded or copied), a new one is refused at once with an error reply; at
+close, the queries still waiting are refused too. Every query is finalised, so no
 caller ever hangs until its timeout.
 """
 
@@ -34,7 +35,9 @@ class QueryWorker:
     """Declares a queryable on ``key`` and answers each query with ``answer(query)``.
 
     ``answer`` runs on the worker thread; an exception in it is logged and the worker goes
-    on. ``refused`` counts the queries refused because too many were waiting.
+    on. ``admit(query)`` (optional) runs in the zenoh callback: an error text refuses the
+    query at once (counted ``over_budget``), None queues it. ``refused`` counts the queries
+    refused because too many were waiting.
     """
 
     def __init__(
@@ -46,10 +49,13 @@ class QueryWorker:
         max_waiting: int = 16,
         busy: bytes = b"busy: too many queries waiting",
         name: str | None = None,
+        admit: Callable[[Any], bytes | None] | None = None,
     ):
         self.key = key
-        self.refused = 0
+        self.refused = 0  # too many waiting
+        self.over_budget = 0  # refused by ``admit``
         self._answer = answer
+        self._admit = admit
         self._busy = busy
         self._queries: queue.Queue[Any] = queue.Queue(maxsize=max_waiting)
         self._thread = threading.Thread(target=self._loop, name=name or f"queries {key}")
@@ -58,6 +64,12 @@ class QueryWorker:
         self._queryable = session.declare_queryable(key, self._on_query)
 
     def _on_query(self, query: Any) -> None:
+        if self._admit is not None:
+            why = self._admit(query)
+            if why is not None:
+                self.over_budget += 1
+                refuse(query, why)
+                return
         try:
             self._queries.put_nowait(query)
         except queue.Full:

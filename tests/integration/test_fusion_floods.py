@@ -23,7 +23,8 @@ pytestmark = pytest.mark.integration
 RATE, DT = 20.0, 0.1
 QUIET_STEPS = 80  # 4 s of quiet world (the first second is left out: start-up)
 ATTACK_S = 6.0  # then this long under attack
-STEPS = QUIET_STEPS + int(ATTACK_S * RATE) + 10
+TAIL_STEPS = 60  # then 3 s of quiet again
+STEPS = QUIET_STEPS + int(ATTACK_S * RATE) + TAIL_STEPS
 FLOODER = REPO_ROOT / "tests" / "support" / "flood.py"
 # A latency floor: on an idle run p95 can be a few ms, and twice a few ms is noise.
 LATENCY_FLOOR_S = 0.05
@@ -49,13 +50,19 @@ class Latencies:
                 f"no sets at t >= {t} within {timeout} s; {len(self.by_t)} so far"
             )
 
-    def newest(self) -> float:
-        with self.cond:
-            return max(self.by_t, default=0.0)
-
     def window(self, after: float, until: float) -> list[float]:
         with self.cond:
             return [lat for t, lat in self.by_t.items() if after < t <= until]
+
+
+class WorldClock:
+    """The world's newest time, from its truth (the attack's window is in world time)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def on_sample(self, sample) -> None:
+        self.t = max(self.t, schemas.WorldTruth.from_bytes(sample.payload.to_bytes()).t)
 
 
 def world_times(after: float, until: float) -> int:
@@ -64,11 +71,15 @@ def world_times(after: float, until: float) -> int:
 
 
 def run_attack(router, start_process, open_client, tmp_path, attack: list[str], fusion_args=()):
-    """A quiet phase, then ``attack`` (flood.py's arguments after the endpoint): the
-    (quiet, attacked) windows as (expected updates, latencies), and the fusion's output."""
+    """A quiet phase, ``attack`` (flood.py's arguments after the endpoint), a quiet phase:
+    the quiet and attacked windows as (expected updates, latencies), and the fusion. Quiet
+    is both phases, so that a load that other work puts on the machine for part of the run
+    weighs on both sides alike."""
     connect = ("-e", router.endpoint, "--no-shm")
-    latencies = Latencies()
-    open_client(router.endpoint).declare_subscriber(keys.FUSION_SETS_KEY, latencies.on_sample)
+    latencies, clock = Latencies(), WorldClock()
+    session = open_client(router.endpoint)
+    session.declare_subscriber(keys.FUSION_SETS_KEY, latencies.on_sample)
+    session.declare_subscriber(keys.WORLD_TRUTH_KEY, clock.on_sample)
     fusion = start_process(
         swarm_command("fusion", *connect, *fusion_args), ready="fusion ready", timeout=TIMEOUT,
         name="fusion",
@@ -91,13 +102,18 @@ def run_attack(router, start_process, open_client, tmp_path, attack: list[str], 
         [sys.executable, str(FLOODER), router.endpoint, *attack, "--seconds", str(ATTACK_S)],
         ready="flood ready", timeout=TIMEOUT, name="flooder",
     )  # fmt: skip
-    attack_from = latencies.newest() + 0.5  # the attack is on for every time after this
+    attack_from = clock.t + 0.5  # the attack is on for every world time after this
     done = flooder.wait_for_line(r"flood done: (\d+) in ([\d.]+) s", TIMEOUT + ATTACK_S)
-    attack_until = latencies.newest()
+    attack_until = clock.t
     assert flooder.wait() == 0
     world.wait_for_line("world done", TIMEOUT)
-    time.sleep(1.0)  # the last sets on their way (only the windows above are scored)
-    quiet = (world_times(1.0, attack_from - 0.5), latencies.window(1.0, attack_from - 0.5))
+    last = round(STEPS * DT - 0.5, 6)  # (the last sets may be lost on the way: "drop")
+    latencies.wait_for_t(last)
+    before, after = (1.0, attack_from - 0.5), (attack_until + 1.0, last)
+    quiet = (
+        world_times(*before) + world_times(*after),
+        latencies.window(*before) + latencies.window(*after),
+    )
     attacked = (world_times(attack_from, attack_until), latencies.window(attack_from, attack_until))
     print(f"attack {attack}: {done.group(0)}; t in ({attack_from:g}, {attack_until:g}]")
     return quiet, attacked, fusion
@@ -109,7 +125,8 @@ def check_held(quiet, attacked) -> None:
     q_p95, a_p95 = np.percentile(q_lat, 95), np.percentile(a_lat, 95)
     print(
         f"quiet: {len(q_lat)}/{q_expected} updates, p95 {q_p95 * 1e3:.0f} ms; "
-        f"attacked: {len(a_lat)}/{a_expected} updates, p95 {a_p95 * 1e3:.0f} ms"
+        f"attacked: {len(a_lat)}/{a_expected} updates, p95 {a_p95 * 1e3:.0f} ms "
+        f"(medians {np.median(q_lat) * 1e3:.0f} and {np.median(a_lat) * 1e3:.0f} ms)"
     )
     assert len(a_lat) >= 0.95 * a_expected, (len(a_lat), a_expected)
     assert a_p95 < 2 * max(q_p95, LATENCY_FLOOR_S), (q_p95, a_p95)
@@ -118,9 +135,15 @@ def check_held(quiet, attacked) -> None:
 def test_a_garbage_flood_on_its_own_key_leaves_the_fusion_its_updates(
     router, start_process, open_client, tmp_path
 ):
-    key = keys.observations_key("evil")
-    quiet, attacked, fusion = run_attack(
-        router, start_process, open_client, tmp_path, ["put", key, "--count", "20000000"]
-    )
+    # The issue's rate: more than a Python subscriber callback can take (100-150k/s here).
+    attack = ["put", keys.observations_key("evil"), "--count", "2000000", "--rate", "140000"]
+    quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
+    check_held(quiet, attacked)
+    assert fusion.stop() == 0
+
+
+def test_large_queries_do_not_hold_the_estimator_up(router, start_process, open_client, tmp_path):
+    attack = ["queries", keys.FUSION_QUERY_KEY, "--count", "100000", "--at-once", "4"]
+    quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
     check_held(quiet, attacked)
     assert fusion.stop() == 0

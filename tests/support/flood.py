@@ -24,18 +24,21 @@ import zenoh
 from support.network import client_config
 
 
-def put_garbage(session: zenoh.Session, key: str, count: int, size: int, seconds: float) -> int:
+def put_garbage(
+    session: zenoh.Session, key: str, count: int, size: int, seconds: float, rate: float
+) -> int:
+    """Garbage puts in batches of 1,000 at ``rate`` a second (0: as fast as it can)."""
     publisher = session.declare_publisher(key)
-    payload = bytes(range(256)) * (size // 256 + 1)
-    payload = payload[:size]
-    deadline = time.monotonic() + seconds
+    payload = (bytes(range(256)) * (size // 256 + 1))[:size]
+    started = time.monotonic()
+    deadline = started + seconds
     sent = 0
-    while sent < count:
+    while sent < count and time.monotonic() < deadline:
         for _ in range(1000):
             publisher.put(payload)
         sent += 1000
-        if time.monotonic() > deadline:
-            break
+        if rate > 0:  # paced: the next batch when it is due
+            time.sleep(max(0.0, started + sent / rate - time.monotonic()))
     return sent
 
 
@@ -73,12 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=16)
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--at-once", type=int, default=4)
+    parser.add_argument("--rate", type=float, default=0.0, help="puts a second (0: no limit)")
     args = parser.parse_args(argv)
     with zenoh.open(client_config(args.endpoint)) as session:
         print("flood ready", flush=True)
         started = time.monotonic()
         if args.mode == "put":
-            n = put_garbage(session, args.key, args.count, args.size, args.seconds)
+            n = put_garbage(session, args.key, args.count, args.size, args.seconds, args.rate)
         elif args.mode == "tokens":
             n = declare_tokens(session, args.key, args.count, args.seconds)
         else:
