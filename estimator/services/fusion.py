@@ -29,7 +29,13 @@ from estimator.checkpoint import FusionCheckpoint, WorldCheck, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
-from estimator.services.limits import QUERIERS, QUERY_POINT_BYTES, message_budgets
+from estimator.services.limits import (
+    MAX_LIVE_SOURCES,
+    QUERIERS,
+    QUERY_POINT_BYTES,
+    message_budgets,
+    waited_for,
+)
 from estimator.services.limits import query_budgets as query_budgets_
 from estimator.services.resume import Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
@@ -38,7 +44,7 @@ from swarm.wire.guard import GuardedSubscriber
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
 from swarm.wire.queries import QueryWorker
-from swarm.wire.rejects import RejectCounter
+from swarm.wire.rejects import LogThrottle, RejectCounter
 from swarm.wire.schemas import SchemaError, SetsQuery
 from swarm.wire.session import undeclare
 
@@ -91,8 +97,11 @@ class FusionService:
         self._work: queue.Queue[Any] = queue.Queue(maxsize=backlog)
         self._lock = threading.Lock()  # the assembler and the counters below
         self._live_lock = threading.Lock()
-        self._live: set[str] = set()
+        self._live: dict[str, None] = {}  # in the order they joined
         self._seen: set[str] = set()
+        self._reported: set[str] = set()  # sources that sent data (the assembler thread's)
+        self._presence_ignored = 0  # tokens beyond MAX_LIVE_SOURCES
+        self._presence_lines = LogThrottle(warn_interval, burst=10)
         self._live_version = 0
         self._counts: Counter[str] = Counter()
         self._fused_generation: int | None = None
@@ -302,16 +311,28 @@ class FusionService:
         if process.role not in self._sources:
             return
         source = f"{process.role}/{process.id}"
+        with self._live_lock:  # anyone may declare tokens: a bounded set is followed
+            if joined and source not in self._live and len(self._live) >= MAX_LIVE_SOURCES:
+                self._presence_ignored += 1
+                return
         guard = self._guards.get(process.role)
         if joined and guard is not None:  # a live sensor is subscribed to even mid-flood
             channel = self._sources[process.role]
             assert channel is not None
             guard.allow(channel.channel.key(id=process.id))
         with self._live_lock:
-            (self._live.add if joined else self._live.discard)(source)
-            self._seen.add(source)
+            if joined:
+                self._live.setdefault(source)
+            else:
+                self._live.pop(source, None)
+            if len(self._seen) < MAX_LIVE_SOURCES:
+                self._seen.add(source)
             self._live_version += 1
-        log.info("%s %s %s", process.role, process.id, "joined" if joined else "left")
+        change = "joined" if joined else "left"
+        left_out = self._presence_lines.allow(change)
+        if left_out is not None:
+            more = f" ({left_out} more {change} since, not logged)" if left_out else ""
+            log.info("%s %s %s%s", process.role, process.id, change, more)
         try:
             self._inbox.put_nowait(_LIVE_CHANGED)
         except queue.Full:
@@ -330,12 +351,18 @@ class FusionService:
         while (item := self._inbox.get()) is not _STOP:
             released: list[Snapshot] = []
             with self._live_lock:
-                version, live = self._live_version, frozenset(self._live)
+                version, live = self._live_version, tuple(self._live)
             with self._lock:
                 try:
+                    if item is not _LIVE_CHANGED and item[0] not in self._reported:
+                        self._reported.add(item[0])  # waited for from now on
+                        applied = -1
                     if version != applied:
                         applied = version
-                        released += self.assembler.set_live(live)
+                        tracking = self.assembler.tracked_ids is not None
+                        released += self.assembler.set_live(
+                            waited_for(live, self._reported, tracking)
+                        )
                     if item is not _LIVE_CHANGED:
                         source, message = item
                         if (source, time_key(message.t)) in self._replayed:
@@ -500,6 +527,7 @@ class FusionService:
             open_times = len(self.assembler.open_times)
         with self._live_lock:
             live, seen = sorted(self._live), sorted(self._seen)
+            ignored = self._presence_ignored
         rejected = self.rejects.counts
         busy = 0 if self._queries is None else self._queries.refused + self._queries.over_budget
         return {
@@ -530,6 +558,7 @@ class FusionService:
                 "refused": counts.get("queries_refused", 0) + busy,
             },
             "sources": {"live": live, "seen": seen},
+            "presence_ignored": ignored,
             "open_times": open_times,
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
             "update_ms": self.fuser.update_summary(),

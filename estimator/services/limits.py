@@ -10,6 +10,7 @@ others nothing. docs/fusion.md explains.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence, Set
 
 from swarm.wire.budgets import Budget, SourceBudgets
 from swarm.wire.schemas import MAX_QUERY_POINTS
@@ -27,6 +28,27 @@ QUERIES_PER_S = 200.0
 BURST_S = 2.0
 MAX_SOURCES = 1024
 """Sender keys given a budget of their own; later ones share one."""
+
+
+MAX_LIVE_SOURCES = 1024
+"""Sensors' presence tokens followed; later ones are ignored (counted)."""
+MAX_UNHEARD = 64
+"""Live sensors that never sent anything still waited for before the reference."""
+
+
+def waited_for(live: Sequence[str], reported: Set[str], tracking: bool) -> frozenset[str]:
+    """The live sources (in the order they joined) the assembler waits for: those that
+    have sent data, and, before the reference (``tracking`` False), the first MAX_UNHEARD
+    silent ones too (a sensor that missed the first world time must not be left out of
+    the reference).
+
+    A token costs nothing to declare: waiting for every silent one would hold each world
+    time back until the window releases it (1,000 fake tokens: p95 latency 34 -> 624 ms).
+    """
+    heard = frozenset(s for s in live if s in reported)
+    if tracking:
+        return heard
+    return heard | frozenset([s for s in live if s not in reported][:MAX_UNHEARD])
 
 
 def message_budgets(messages: float = MESSAGES_PER_S, nbytes: float = BYTES_PER_S) -> SourceBudgets:

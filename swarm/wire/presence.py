@@ -17,8 +17,19 @@ from dataclasses import dataclass
 import zenoh
 
 from swarm.wire import keys
+from swarm.wire.rejects import LogThrottle
 
 log = logging.getLogger(__name__)
+# Tokens anyone may declare: a flood of odd ones must not flood the log.
+_ignored_lines = LogThrottle(interval=5.0)
+
+
+def _ignore(exc: Exception) -> None:
+    left_out = _ignored_lines.allow("ignored token")
+    if left_out is not None:
+        more = f" ({left_out} more since)" if left_out else ""
+        log.warning("ignoring presence token: %s%s", exc, more)
+
 
 LEASE_MS = 1000
 """Transport lease of every process (ms): a hung process's token goes after this long."""
@@ -83,7 +94,7 @@ def live_processes(
         try:
             found.add(Process.from_key(reply.ok.key_expr))
         except keys.KeyExprError as exc:
-            log.warning("ignoring presence token: %s", exc)
+            _ignore(exc)
     return sorted(found)
 
 
@@ -173,7 +184,7 @@ class PresenceWatcher:
         try:
             process = Process.from_key(sample.key_expr)
         except keys.KeyExprError as exc:
-            log.warning("ignoring presence token: %s", exc)
+            _ignore(exc)
             return
         joined = sample.kind == zenoh.SampleKind.PUT
         with self._changed:

@@ -147,3 +147,16 @@ def test_large_queries_do_not_hold_the_estimator_up(router, start_process, open_
     quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
     check_held(quiet, attacked)
     assert fusion.stop() == 0
+
+
+def test_a_thousand_fake_presence_tokens_neither_slow_the_fusion_nor_flood_its_log(
+    router, start_process, open_client, tmp_path
+):
+    attack = ["tokens", keys.presence_key("observer", "fake"), "--count", "1000"]
+    quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
+    check_held(quiet, attacked)
+    assert fusion.stop() == 0
+    lines = fusion.output.splitlines()
+    fake = [line for line in lines if "fake" in line]
+    # Ten joins and ten leaves a cause and interval, and a line saying how many more.
+    assert len(fake) <= 30, f"{len(fake)} lines about fake tokens, such as {fake[:3]}"

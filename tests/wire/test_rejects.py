@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from swarm.wire.rejects import RejectCounter
+from swarm.wire.rejects import LogThrottle, RejectCounter
 
 
 def test_counts_everything_and_logs_each_reason_at_most_once_per_interval(caplog):
@@ -51,3 +51,13 @@ def test_counting_from_many_threads_loses_nothing():
     for thread in threads:
         thread.join()
     assert counter.total == 8000
+
+
+def test_a_log_throttle_allows_a_burst_per_cause_and_then_says_how_many_it_left_out():
+    now = [0.0]
+    throttle = LogThrottle(interval=5.0, burst=2, clock=lambda: now[0])
+    assert [throttle.allow("joined") for _ in range(1000)][:3] == [0, 0, None]
+    assert throttle.allow("left") == 0  # each cause has its own
+    now[0] = 5.0
+    assert throttle.allow("joined") == 998 and throttle.allow("joined") == 0
+    assert throttle.allow("joined") is None
