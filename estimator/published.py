@@ -19,6 +19,8 @@ from threadpoolctl import threadpool_limits
 from estimator.online import OnlineCoherentSets
 from swarm.wire.schemas import CoherentSets, SetsReply
 
+CHUNK = 8192  # points labelled at a time
+
 
 @dataclass(frozen=True, eq=False)
 class Published:
@@ -38,6 +40,9 @@ class Published:
         """The sets, and the labels of ``points`` if given (and there are sets)."""
         if self.sets is None or self.model is None or points is None:
             return SetsReply(self.sets)
-        # As the estimator's updates: spinning BLAS threads would take the other core.
-        with threadpool_limits(self.model.blas_threads, user_api="blas"):
-            return SetsReply(self.sets, self.model.predict(points))
+        # As the estimator's updates: spinning BLAS threads would take the other core. In
+        # chunks, so that the estimator's thread gets the interpreter between them.
+        model = self.model
+        with threadpool_limits(model.blas_threads, user_api="blas"):
+            labels = [model.predict(points[i : i + CHUNK]) for i in range(0, len(points), CHUNK)]
+        return SetsReply(self.sets, np.concatenate(labels) if labels else model.predict(points))

@@ -32,6 +32,7 @@ from estimator.services.checkpoints import CheckpointWriter
 from estimator.services.limits import (
     MAX_LIVE_SOURCES,
     QUERIERS,
+    QUERY_NICE,
     QUERY_POINT_BYTES,
     message_budgets,
     waited_for,
@@ -176,7 +177,7 @@ class FusionService:
         self._queries = QueryWorker(
             session, keys.FUSION_QUERY_KEY, self._answer, max_waiting=256,
             busy=b"fusion busy: too many queries waiting", name="fusion queries",
-            admit=self._admit_query,
+            admit=self._admit_query, nice=QUERY_NICE,
         )  # fmt: skip
         self._watcher = PresenceWatcher(session, on_join=self._on_join, on_leave=self._on_leave)
         for name, source in self._sources.items():

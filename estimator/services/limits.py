@@ -101,6 +101,9 @@ def limits_from_args(args: argparse.Namespace) -> tuple[SourceBudgets, SourceBud
     )
 
 
+QUERY_NICE = 10
+"""How much lower the query worker's priority is: labelling many points must not take the
+CPU from the estimator (measured: a 100k-point query, 0.6-2 s here, raised the p95)."""
 QUERY_POINT_BYTES = 16
 """Bytes of one query point on the wire (two float64): a query's size bounds its points."""
 QUERIERS = "queries"

@@ -11,6 +11,7 @@ caller ever hangs until its timeout.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 from collections.abc import Callable
@@ -37,7 +38,8 @@ class QueryWorker:
     ``answer`` runs on the worker thread; an exception in it is logged and the worker goes
     on. ``admit(query)`` (optional) runs in the zenoh callback: an error text refuses the
     query at once (counted ``over_budget``), None queues it. ``refused`` counts the queries
-    refused because too many were waiting.
+    refused because too many were waiting. ``nice`` > 0 runs the worker at that lower
+    priority (on Linux, where a thread has its own), so long answers yield the CPU.
     """
 
     def __init__(
@@ -50,12 +52,14 @@ class QueryWorker:
         busy: bytes = b"busy: too many queries waiting",
         name: str | None = None,
         admit: Callable[[Any], bytes | None] | None = None,
+        nice: int = 0,
     ):
         self.key = key
         self.refused = 0  # too many waiting
         self.over_budget = 0  # refused by ``admit``
         self._answer = answer
         self._admit = admit
+        self._nice = nice
         self._busy = busy
         self._queries: queue.Queue[Any] = queue.Queue(maxsize=max_waiting)
         self._thread = threading.Thread(target=self._loop, name=name or f"queries {key}")
@@ -77,6 +81,13 @@ class QueryWorker:
             refuse(query, self._busy)
 
     def _loop(self) -> None:
+        if self._nice:  # Linux: a thread's own priority, below the service's other work
+            try:
+                tid = threading.get_native_id()
+                lower = min(19, os.getpriority(os.PRIO_PROCESS, tid) + self._nice)
+                os.setpriority(os.PRIO_PROCESS, tid, lower)
+            except (AttributeError, OSError) as exc:
+                log.debug("query worker priority: %s", exc)
         while (query := self._queries.get()) is not _STOP:
             try:
                 with query:

@@ -7,6 +7,7 @@ its p95 latency under twice the quiet p95 measured in the same run.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -72,7 +73,8 @@ def world_times(after: float, until: float) -> int:
 
 def run_attack(router, start_process, open_client, tmp_path, attack: list[str], fusion_args=()):
     """A quiet phase, ``attack`` (flood.py's arguments after the endpoint), a quiet phase:
-    the quiet and attacked windows as (expected updates, latencies), and the fusion. Quiet
+    the quiet and attacked windows as (expected updates, latencies), the fusion, and the
+    attack's rate (items a second). Quiet
     is both phases, so that a load that other work puts on the machine for part of the run
     weighs on both sides alike."""
     connect = ("-e", router.endpoint, "--no-shm")
@@ -116,7 +118,10 @@ def run_attack(router, start_process, open_client, tmp_path, attack: list[str], 
     )
     attacked = (world_times(attack_from, attack_until), latencies.window(attack_from, attack_until))
     print(f"attack {attack}: {done.group(0)}; t in ({attack_from:g}, {attack_until:g}]")
-    return quiet, attacked, fusion
+    if os.environ.get("FLOOD_DEBUG"):  # the latencies by world time, and the guard's lines
+        print(sorted((t, round(lat * 1e3)) for t, lat in latencies.by_t.items()))
+        print([line for line in fusion.output.splitlines() if "swarm.wire.guard" in line])
+    return quiet, attacked, fusion, int(done.group(1)) / float(done.group(2))
 
 
 def check_held(quiet, attacked) -> None:
@@ -136,15 +141,19 @@ def test_a_garbage_flood_on_its_own_key_leaves_the_fusion_its_updates(
     router, start_process, open_client, tmp_path
 ):
     # The issue's rate: more than a Python subscriber callback can take (100-150k/s here).
+    # At the lowest priority: on this 2-core machine the flooder's own process would
+    # otherwise take a core from everything else, which no defence of the fusion changes.
     attack = ["put", keys.observations_key("evil"), "--count", "2000000", "--rate", "140000"]
-    quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
+    attack += ["--nice", "19"]
+    quiet, attacked, fusion, rate = run_attack(router, start_process, open_client, tmp_path, attack)
+    assert rate >= 100_000, f"the flooder reached only {rate:.0f} puts a second"
     check_held(quiet, attacked)
     assert fusion.stop() == 0
 
 
 def test_large_queries_do_not_hold_the_estimator_up(router, start_process, open_client, tmp_path):
     attack = ["queries", keys.FUSION_QUERY_KEY, "--count", "100000", "--at-once", "4"]
-    quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
+    quiet, attacked, fusion, _ = run_attack(router, start_process, open_client, tmp_path, attack)
     check_held(quiet, attacked)
     assert fusion.stop() == 0
 
@@ -153,7 +162,7 @@ def test_a_thousand_fake_presence_tokens_neither_slow_the_fusion_nor_flood_its_l
     router, start_process, open_client, tmp_path
 ):
     attack = ["tokens", keys.presence_key("observer", "fake"), "--count", "1000"]
-    quiet, attacked, fusion = run_attack(router, start_process, open_client, tmp_path, attack)
+    quiet, attacked, fusion, _ = run_attack(router, start_process, open_client, tmp_path, attack)
     check_held(quiet, attacked)
     assert fusion.stop() == 0
     lines = fusion.output.splitlines()

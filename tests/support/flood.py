@@ -8,6 +8,7 @@ It prints ``flood ready`` once connected, then ``flood done: <n> in <s> s`` and 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -77,7 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--at-once", type=int, default=4)
     parser.add_argument("--rate", type=float, default=0.0, help="puts a second (0: no limit)")
+    parser.add_argument("--nice", type=int, default=0, help="run this much lower in priority")
     args = parser.parse_args(argv)
+    if args.nice:  # an attacker on another machine would not take this one's CPU
+        os.nice(args.nice)
     with zenoh.open(client_config(args.endpoint)) as session:
         print("flood ready", flush=True)
         started = time.monotonic()
