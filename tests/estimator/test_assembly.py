@@ -628,7 +628,7 @@ def test_summarise_ms():
         (["--period-x", "0"], "--period-x"),
         (["--status-every", "0"], "--status-every"),
         (["--id", "a/b"], "--id"),
-        (["--stats", "/nonexistent-dir/stats.json"], "--stats"),
+        (["--out", "/nonexistent-dir/stats.json"], "--out"),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )
@@ -636,5 +636,5 @@ def test_cli_refuses_bad_flags_before_opening_a_session(flags, message, caplog):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     with caplog.at_level(logging.ERROR, logger="estimator.services.fusion_cli"):
-        assert run(parser.parse_args(flags)) == 1
+        assert run(parser.parse_args(flags)) == 2  # a usage error
     assert message in caplog.text
