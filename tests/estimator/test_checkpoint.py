@@ -263,6 +263,18 @@ def test_the_service_refuses_a_corrupt_checkpoint_and_leaves_it_alone(saved, tmp
     assert "not resuming" in caplog.text
 
 
+def test_with_fresh_a_refused_checkpoint_is_set_aside_and_the_service_starts(
+    saved, tmp_path, caplog
+):
+    saved.write_bytes(saved.read_bytes()[:-5])  # torn
+    torn = saved.read_bytes()
+    assert run(fusion_args(tmp_path, "--checkpoint", str(saved), "--fresh")) == 1
+    assert "truncated" in caplog.text and "starting afresh (--fresh)" in caplog.text
+    assert "no zenoh router answers" in caplog.text  # (none here): it went on to start
+    (aside,) = tmp_path.glob("fusion.ckpt.stale-*")
+    assert aside.read_bytes() == torn and not saved.exists()
+
+
 def test_the_service_resumes_only_from_a_checkpoint_of_its_own_flags(gyre, tmp_path, caplog):
     caplog.set_level(logging.INFO, logger="estimator.services.fusion_cli")
     path = tmp_path / "own.ckpt"
