@@ -38,14 +38,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--wait",
         type=float,
         default=15.0,
-        metavar="S",
+        metavar="SECONDS",
         help="seconds to wait for the vehicle's heartbeat (default: 15)",
     )
     common.add_argument(
         "--timeout",
         type=float,
         default=ground.DEFAULT_TIMEOUT,
-        metavar="S",
+        metavar="SECONDS",
         help=f"seconds to wait for each answer before sending again "
         f"(default: {ground.DEFAULT_TIMEOUT})",
     )

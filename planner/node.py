@@ -360,13 +360,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="plan on the sets of world time T or later (default: 0, the first sets)",
     )
     parser.add_argument(
-        "--wait-sets", type=float, default=120.0, metavar="S", help="longest wait for them"
+        "--wait-sets", type=float, default=120.0, metavar="SECONDS", help="longest wait for them"
     )
     parser.add_argument(
-        "--deadline", type=float, default=300.0, metavar="S", help="simulated s per mission"
+        "--deadline",
+        type=float,
+        default=300.0,
+        metavar="SECONDS",
+        help="simulated seconds per mission",
     )
     parser.add_argument(
-        "--radius", type=float, default=0.2, metavar="M", help="goal radius of success"
+        "--radius", type=float, default=0.2, metavar="METRES", help="goal radius of success"
     )
     parser.add_argument(
         "--out", type=Path, metavar="FILE.json", help="write each boat's outcome here (JSON)"

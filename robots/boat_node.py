@@ -126,7 +126,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--acceptance-radius",
         type=float,
         default=boat.ACCEPTANCE_RADIUS,
-        metavar="M",
+        metavar="METRES",
         help=f"waypoint radius when an item gives none (default: {boat.ACCEPTANCE_RADIUS})",
     )
     parser.add_argument(

@@ -224,7 +224,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model-seed",
         type=int,
-        metavar="S",
+        metavar="SECONDS",
         help="tank only: simulate a noisy model of the gyre (robots.flows.SingleGyre.perturbed "
         "with a Generator seeded S) instead of the gyre itself",
     )

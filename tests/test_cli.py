@@ -78,7 +78,8 @@ def test_shell_completion_offers_the_options_of_a_subcommand(tmp_path):
 
 
 def test_every_help_writes_defaults_one_way():
-    """``(default: X)`` in every command's --help, never ``(default X)`` or a bare ``(X)``."""
+    """``(default: X)`` in every command's --help, never ``(default X)`` or a bare ``(X)``;
+    units as words in the metavars (``--deadline SECONDS``, not ``--deadline S``)."""
     import re
 
     from swarm import cli
@@ -91,6 +92,7 @@ def test_every_help_writes_defaults_one_way():
             text = " ".join(each.format_help().split())
             assert not re.search(r"\(default [^:]|; default \d", text), each.prog
             assert not re.search(r"\([\d.e-]+\) \(default:", text), each.prog
+            assert not re.search(r"--[\w-]+ [SM](?![\w/])", text), each.prog
             stated += "(default: " in text
     assert stated > len(COMMANDS)
 

@@ -146,7 +146,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--history-wait",
         type=float,
         default=2.0,
-        metavar="S",
+        metavar="SECONDS",
         help="on resuming, wait at most S s to hear every live sensor before asking for "
         "their history (default: 2)",
     )

@@ -77,15 +77,15 @@ def add_limit_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("limits (per sender, against floods)")
     group.add_argument(
         "--max-messages", type=float, default=MESSAGES_PER_S, metavar="N",
-        help=f"messages a second from one sensor key (default {MESSAGES_PER_S:g})",
+        help=f"messages a second from one sensor key (default: {MESSAGES_PER_S:g})",
     )  # fmt: skip
     group.add_argument(
         "--max-bytes", type=float, default=BYTES_PER_S, metavar="N",
-        help=f"bytes a second from one sensor key (default {BYTES_PER_S:g})",
+        help=f"bytes a second from one sensor key (default: {BYTES_PER_S:g})",
     )  # fmt: skip
     group.add_argument(
         "--max-query-points", type=float, default=QUERY_POINTS_PER_S, metavar="N",
-        help=f"query points labelled a second (default {QUERY_POINTS_PER_S:g})",
+        help=f"query points labelled a second (default: {QUERY_POINTS_PER_S:g})",
     )  # fmt: skip
 
 

@@ -504,7 +504,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--kill-every",
         type=float,
         default=None,
-        metavar="S",
+        metavar="SECONDS",
         help="mean seconds between kills (default: 20; quick 6)",
     )
     parser.add_argument(

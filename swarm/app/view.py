@@ -236,19 +236,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from swarm.wire.config import add_zenoh_arguments
 
     parser.add_argument(
-        "--web-port", type=_port, default=9090, help="port of the web page (default 9090)"
+        "--web-port", type=_port, default=9090, metavar="PORT", help="port of the web page"
     )
     parser.add_argument(
         "--grpc-port",
         type=_port,
         default=9876,
-        help="port the page reads its data from (default 9876); a browser needs both",
+        metavar="PORT",
+        help="port the page reads its data from; a browser needs both",
     )
     parser.add_argument(
         "--bind",
         default="127.0.0.1",
         metavar="ADDRESS",
-        help="address both ports listen on (default 127.0.0.1: this machine only); "
+        help="address both ports listen on (default: 127.0.0.1, this machine only); "
         "--bind 0.0.0.0 lets a browser on another host open the view",
     )
     parser.add_argument(
@@ -262,14 +263,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=_positive_rate,
         default=2.0,
         metavar="HZ",
-        help="draw the newest message of each key this often (default 2): a page's viewer "
-        "without a GPU keeps up with a few updates a second",
+        help="draw the newest message of each key this often, per second (default: 2): a "
+        "page's viewer without a GPU keeps up with a few updates a second",
     )
     parser.add_argument(
         "--memory-limit",
         default="25%",
         metavar="SIZE",
-        help="history the server keeps for a page opened late, e.g. 2GiB (default 25%% of RAM)",
+        help="history the server keeps for a page opened late, e.g. 2GiB (default: 25%% of RAM)",
     )
     add_zenoh_arguments(parser)
 
