@@ -107,10 +107,12 @@ def sets_beside_truth_figure(
     n_sets = int(max(labels.max(), truth.max())) + 1
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), squeeze=False, layout="constrained")
     at = "" if t is None else f" at t = {t:g}"
+    # The truth is renumbered after the fusion's sets, not the other way round: the fusion's
+    # set k keeps its own colour here, as in every figure and the live view that show it.
     scatter_sets(
         axes[0, 0],
         positions,
-        colours_matched_to(labels, truth),
+        labels,
         f"fusion service{at} (live, noisy partial views): ARI {ari:.3f}",
         n_sets,
         units,
@@ -121,7 +123,7 @@ def sets_beside_truth_figure(
     scatter_sets(
         axes[0, 1],
         positions,
-        truth,
+        colours_matched_to(truth, labels),
         f"offline{at}, from the world's full truth",
         n_sets,
         units,
