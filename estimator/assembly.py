@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
 
 from swarm.wire import keys, roles, schemas
+from swarm.wire.admission import MAX_LEAD, TimeAdmission
 from swarm.wire.roles import Source
 from swarm.wire.schemas import TIME_QUANTUM, GliderFix, ObservationBatch, SchemaError
 
@@ -68,6 +69,7 @@ REJECT_REASONS: Mapping[str, str] = MappingProxyType(
         "duplicate": "a second message from one source for one time",
         "late": "a message for a time already released",
         "too_many_sources": "more sources for one time than the assembler accepts",
+        "time_jump": "a time far ahead of the fused time, held aside and never corroborated",
     }
 )
 
@@ -244,6 +246,8 @@ COUNTERS = (
     "duplicate",  # refused: second message of one source for one time
     "late",  # refused: time already released
     "too_many_sources",  # refused: the time already has max_sources sources
+    "held",  # messages held aside on arrival: far ahead of the fused time (time admission)
+    "time_jump",  # held messages refused: refuted by their source, or pushed out
     "released",  # times released (assembled or skipped)
     "assembled",  # snapshots handed on (the reference included)
     "too_few_observed",  # released snapshots skipped: fewer than min_observed particles
@@ -270,6 +274,8 @@ class SnapshotAssembler:
         min_observed: int = 10,
         max_sources: int = schemas.MAX_SOURCES,
         reference_patience: int = REFERENCE_PATIENCE,
+        max_lead: float = MAX_LEAD,
+        reject: Callable[[str, str], None] | None = None,
     ):
         for name, value, low in (
             ("window_steps", window_steps, 0),
@@ -283,6 +289,13 @@ class SnapshotAssembler:
         self.min_observed = min_observed
         self.max_sources = max_sources
         self.reference_patience = reference_patience
+        # How a refusal of a message other than the one being added is reported (a held
+        # message given up, one of a corroborated jump): the service's reject counter.
+        self.reject = reject
+        # Sources lead the fused time by up to a window of times: the bound must exceed it.
+        self._admission: TimeAdmission[tuple[str, ObservationBatch | GliderFix]] = TimeAdmission(
+            max_lead=max(float(max_lead), 2.0 * (window_steps + 1))
+        )
         self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self._open: dict[int, _OpenTime] = {}
         self._live: frozenset[str] = frozenset()
@@ -308,6 +321,11 @@ class SnapshotAssembler:
         return [self._open[k].t for k in sorted(self._open)]
 
     @property
+    def held_aside(self) -> int:
+        """Messages held aside now (far ahead of the fused time, not yet corroborated)."""
+        return self._admission.held
+
+    @property
     def live(self) -> frozenset[str]:
         return self._live
 
@@ -322,9 +340,58 @@ class SnapshotAssembler:
     ) -> list[Snapshot]:
         """Take one message from ``source`` ("<role>/<id>"; default: ``source_name(message)``);
         returns the snapshots it releases. Raises Rejected (late, duplicate,
-        too_many_sources) without changing anything else."""
+        too_many_sources) without changing anything else. A message far ahead of the
+        fused time is held aside (swarm.wire.admission) and taken only once corroborated;
+        held messages given up are counted "time_jump" and passed to ``reject``."""
         source = source_name(message) if source is None else source
         key = time_key(message.t)
+        verdict = self._admission.offer(
+            source,
+            key,
+            (source, message),
+            clock=self._last_released,
+            live=self._live if self._live_known else None,
+        )
+        for held_source, held in verdict.refused:
+            self.counts["time_jump"] += 1
+            self._report(
+                Rejected(
+                    "time_jump",
+                    f"{held_source} at t={held.t:g}: far ahead of the fused time, not corroborated",
+                )
+            )
+        if verdict.held:
+            self.counts["held"] += 1
+            log.debug("held aside: %s at t=%g (fused time %s)", source, message.t, self._clock())
+            return []
+        if len(verdict.admitted) == 1:
+            return self._take(message, source, key)
+        log.warning(
+            "a jump of the clock corroborated by %s: taking %d held messages from t=%g",
+            ", ".join(sorted({s for s, _ in verdict.admitted})),
+            len(verdict.admitted),
+            verdict.admitted[0][1].t,
+        )
+        released: list[Snapshot] = []
+        for held_source, held in verdict.admitted:
+            try:
+                released += self._take(held, held_source, time_key(held.t))
+            except Rejected as exc:  # counted by _take
+                self._report(exc)
+        return released
+
+    def _clock(self) -> str:
+        return "none" if self.released_t is None else f"{self.released_t:g}"
+
+    def _report(self, exc: Rejected) -> None:
+        """Report the refusal of a message that is not the one being added."""
+        if self.reject is not None:
+            self.reject(exc.reason, exc.detail)
+        else:
+            log.warning("%s", exc)
+
+    def _take(self, message: ObservationBatch | GliderFix, source: str, key: int) -> list[Snapshot]:
+        """Put ``message`` into its open time (Rejected: late, duplicate, too many)."""
         if self._last_released is not None and key <= self._last_released:
             self.counts["late"] += 1
             raise Rejected("late", f"{source} at t={message.t:g}: that time is released")
@@ -351,9 +418,26 @@ class SnapshotAssembler:
         self._were_live = self._were_live or bool(self._live)
         return self._release_ready()
 
-    def flush(self) -> list[Snapshot]:
-        """Release every open time, oldest first."""
-        return [s for key in sorted(self._open) for s in self._release(key, "flush")]
+    def flush(self, through: float | None = None) -> list[Snapshot]:
+        """Release every open time (up to ``through``, when given), oldest first."""
+        last = None if through is None else time_key(through)
+        keys_ = [key for key in sorted(self._open) if last is None or key <= last]
+        return [s for key in keys_ for s in self._release(key, "flush")]
+
+    @property
+    def released_t(self) -> float | None:
+        """The newest world time released (the fused time), None before any."""
+        last = self._last_released
+        return None if last is None else last * TIME_QUANTUM
+
+    def knows(self, source: str, t: float) -> bool:
+        """Whether a message of ``source`` at ``t`` would add nothing: its time is released
+        already, or ``source`` has reported for it (a history reply the live run had)."""
+        key = time_key(t)
+        if self._last_released is not None and key <= self._last_released:
+            return True
+        slot = self._open.get(key)
+        return slot is not None and source in slot.messages
 
     def resume(self, tracked_ids: np.ndarray, last_released_t: float, next_index: int) -> None:
         """Go on where another assembler stopped (a checkpoint): tracking ``tracked_ids``

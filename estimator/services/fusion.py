@@ -74,6 +74,7 @@ class FusionService:
         self.assembler = assembler
         self.process_id = keys.validate_id(process_id, "fusion id")
         self.rejects = RejectCounter(log, "rejected message", interval=warn_interval)
+        self.assembler.reject = self.rejects  # held messages it gives up (time admission)
         self._skips = RejectCounter(log, "skipped snapshot", interval=warn_interval)
         self._query_warnings = RejectCounter(log, "refused query", interval=warn_interval)
         self._sources = {r.name: r.source for r in roles.sources()}
@@ -441,13 +442,14 @@ class FusionService:
         """The counters, as written to ``--out`` (docs/fusion.md lists them).
 
         ``received`` = ``accepted`` + the sum of ``rejected`` (by reason; "late" and
-        "duplicate" included).
+        "duplicate" included) + ``held_aside`` (far-future messages not judged yet).
         """
         with self._lock:
             a = dict(self.assembler.counts)
             counts = dict(self._counts)
             tracked = self.assembler.tracked_ids
             open_times = len(self.assembler.open_times)
+            held = self.assembler.held_aside
         with self._live_lock:
             live, seen = sorted(self._live), sorted(self._seen)
         rejected = self.rejects.counts
@@ -455,7 +457,7 @@ class FusionService:
         return {
             "id": self.process_id,
             "uptime_s": round(time.monotonic() - self._started, 3),
-            "received": a["accepted"] + sum(rejected.values()),
+            "received": a["accepted"] + sum(rejected.values()) + held,
             "accepted": a["accepted"],
             "rejected": rejected,
             "late_dropped": a["late"],
@@ -481,6 +483,7 @@ class FusionService:
             },
             "sources": {"live": live, "seen": seen},
             "open_times": open_times,
+            "held_aside": held,
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
             "update_ms": self.fuser.update_summary(),
             "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),

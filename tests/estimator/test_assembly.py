@@ -283,6 +283,44 @@ def test_window_releases_a_time_when_a_later_time_beyond_the_window_arrives():
     assert asm.open_times == [1.0, 2.0, 3.0]
 
 
+def test_far_future_times_are_held_aside_and_never_move_the_fused_time():
+    # Issue 15, defect 1: seven far-future times filled the window, the released time
+    # went to 1e9 and every real message was late from then on.
+    asm = SnapshotAssembler(window_steps=5, min_observed=1)
+    reported = []
+    asm.set_live(["observer/a", "observer/b"])
+    for step in range(10):
+        for o in ("a", "b"):
+            reported += asm.add(batch(o, step * 0.1, [1, 2]))
+    for i in range(7):  # on a's own key, consecutive; and from an unknown id
+        assert asm.add(batch("a", 1e9 + i * 0.1, [1])) == []
+        assert asm.add(batch("evil", 2e9 * (i + 1), [1])) == []
+    assert asm.counts["held"] == 14 and asm.held_aside == 14
+    refusals = []
+    asm.reject = lambda reason, detail: refusals.append(reason)
+    for step in range(10, 20):
+        for o in ("a", "b"):
+            reported += asm.add(batch(o, step * 0.1, [1, 2]))
+    assert [round(s.t, 6) for s in reported] == [round(0.1 * k, 6) for k in range(20)]
+    assert asm.counts["late"] == 0 and asm.released_t == pytest.approx(1.9)
+    assert refusals == ["time_jump"] * 7 and asm.counts["time_jump"] == 7
+    assert asm.held_aside == 7  # the unknown id's: bounded, never corroborated
+
+
+def test_a_jump_every_live_source_makes_is_taken():
+    asm = SnapshotAssembler(window_steps=2, min_observed=1)
+    asm.set_live(["observer/a", "observer/b"])
+    for step in range(10):
+        for o in ("a", "b"):
+            asm.add(batch(o, float(step), [1, 2]))
+    out = []
+    for step in range(1000, 1003):  # the fusion was cut off for a long while
+        for o in ("a", "b"):
+            out += asm.add(batch(o, float(step), [1, 2]))
+    assert [s.t for s in out] == [1000.0, 1001.0, 1002.0]
+    assert asm.held_aside == 0 and asm.counts["late"] == 0
+
+
 def test_out_of_order_within_the_window_is_accepted_and_released_in_order():
     asm = SnapshotAssembler(window_steps=3, min_observed=1)
     out = []

@@ -15,57 +15,22 @@ from __future__ import annotations
 
 import json
 import signal
-import threading
-from collections import defaultdict
 
 import numpy as np
 import pytest
 from sklearn.metrics import adjusted_rand_score
 from support import swarm_command
 from support.resilience import TIMEOUT
+from support.sets import SetsRecorder, differences
 
 from estimator import checkpoint as ck
-from swarm.wire import keys, schemas
+from swarm.wire import keys
 
 pytestmark = pytest.mark.integration
 
 STEPS, RATE, DT = 120, 20.0, 0.1  # 6 s of world at 20 Hz
 LAST_T = STEPS * DT  # the world's last time, computed as the world does
 KILL_AFTER_T = 1.0  # the restarted fusion is killed once both published sets this late
-
-
-class SetsRecorder:
-    """Every CoherentSets published, grouped by world time."""
-
-    def __init__(self) -> None:
-        self.cond = threading.Condition()
-        self.by_t: dict[float, list[schemas.CoherentSets]] = defaultdict(list)
-
-    def on_sample(self, sample) -> None:
-        sets = schemas.CoherentSets.from_bytes(sample.payload.to_bytes())
-        with self.cond:
-            self.by_t[sets.t].append(sets)
-            self.cond.notify_all()
-
-    def wait(self, predicate, what: str, timeout: float = TIMEOUT) -> None:
-        with self.cond:
-            assert self.cond.wait_for(lambda: predicate(self.by_t), timeout), (
-                f"{what} within {timeout} s; sets at {len(self.by_t)} times"
-            )
-
-
-def differences(a: schemas.CoherentSets, b: schemas.CoherentSets) -> list[str]:
-    """What differs between two sets for one world time (nothing, if all is well)."""
-    out = []
-    for name in ("ids", "labels", "eigenvalues", "positions"):
-        if not np.array_equal(getattr(a, name), getattr(b, name), equal_nan=name == "positions"):
-            out.append(name)
-    for name in ("step", "n_observed"):
-        if getattr(a, name) != getattr(b, name):
-            out.append(f"{name} {getattr(a, name)} != {getattr(b, name)}")
-    if set(a.source_stamps) != set(b.source_stamps):
-        out.append(f"sources {sorted(a.source_stamps)} != {sorted(b.source_stamps)}")
-    return out
 
 
 def both_published_after(t: float):
