@@ -19,6 +19,7 @@ import numpy as np
 import zenoh
 
 from swarm.wire import keys, schemas
+from swarm.wire.admission import StreamGuard
 from swarm.wire.history import DEFAULT_BYTES, DEFAULT_ITEMS, History, HistoryServer
 from swarm.wire.mailbox import LatestPayload, PayloadQueue
 from swarm.wire.presence import declare_presence
@@ -88,6 +89,35 @@ def history_from_args(args: argparse.Namespace) -> History | None:
     return History(args.history, max(1, int(args.history_mb * 2**20)))
 
 
+def truth_guard() -> StreamGuard[schemas.WorldTruth]:
+    """The admission of the world's truths, by (step, t): a step is one unit before its
+    pace is measured, a time is judged once it is (swarm.wire.admission)."""
+    return StreamGuard((1.0, None))
+
+
+def admit_truth(
+    guard: StreamGuard[schemas.WorldTruth], truth: schemas.WorldTruth, rejections: RejectCounter
+) -> list[schemas.WorldTruth]:
+    """The truths to sense now, oldest first, after ``truth`` came: itself; none while it is
+    held aside (a jump of step or time); or a held jump that it corroborated. A truth not
+    ahead of the last one is handed on for the sensor to judge (stale; step 0 is a
+    restarted world, which starts the guard afresh). Held truths that the world's next
+    step refutes are refused ("time_jump")."""
+    verdict = guard.offer((truth.step, truth.t), truth)
+    if verdict.behind:
+        if truth.step == 0:
+            guard.reset()
+            guard.offer((truth.step, truth.t), truth)
+        return [truth]
+    after = "-" if guard.last is None else int(guard.last[0])
+    for held in verdict.refused:
+        rejections.reject(
+            "time_jump",
+            f"step {held.step} t={held.t:g}: far ahead of step {after}, not corroborated",
+        )
+    return list(verdict.admitted)
+
+
 def serve_sensor(
     config: zenoh.Config,
     stop: threading.Event | None,
@@ -109,13 +139,15 @@ def serve_sensor(
     Declares its presence and publisher on ``key``, fills ``mailbox`` from the world's
     truth, and publishes ``sense(truth)`` of every truth taken from it (None: nothing to
     publish; ``sense`` counts its own rejections). Malformed truths are rejected
-    ("malformed"), and so is every truth a full PayloadQueue dropped ("queue_full").
+    ("malformed"), and so is every truth a full PayloadQueue dropped ("queue_full"); a
+    jump of the world's step or time is held aside until corroborated (``admit_truth``).
     With ``history``, every message published is kept there and served on
     ``history_key``. ``ready`` logs that the sensor is up.
     """
 
     published = 0
     dropped = 0
+    guard = truth_guard()
     with StopSignal(event=stop) as stopper, open_session(config) as session:
         token = declare_presence(session, role, sensor_id)
         publisher = session.declare_publisher(key, encoding=schemas.ENCODING)
@@ -139,14 +171,15 @@ def serve_sensor(
                 except schemas.SchemaError as exc:
                     rejections.reject("malformed", exc)
                     continue
-                message = sense(truth)
-                if message is None:
-                    continue
-                payload = message.to_bytes()
-                publisher.put(payload)
-                published += 1
-                if history is not None:
-                    history.append(message.t, payload)
+                for admitted in admit_truth(guard, truth, rejections):
+                    message = sense(admitted)
+                    if message is None:
+                        continue
+                    payload = message.to_bytes()
+                    publisher.put(payload)
+                    published += 1
+                    if history is not None:
+                        history.append(message.t, payload)
         finally:
             if server is not None:
                 server.close()

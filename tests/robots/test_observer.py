@@ -23,9 +23,10 @@ from robots.observer import (
     run,
     settings_from_args,
 )
-from robots.sensors import sensor_rng
+from robots.sensors import admit_truth, sensor_rng, truth_guard
 from swarm.wire import schemas
 from swarm.wire.mailbox import LatestPayload, PayloadQueue
+from swarm.wire.rejects import RejectCounter
 
 FOV = (0.5, 1.5, 0.25, 0.75)
 BOX = ((0.0, 2.0), (0.0, 1.0))  # the double gyre's domain
@@ -252,6 +253,35 @@ def test_observer_starts_again_when_the_world_restarts():
     batch = observer.step(truth(0, POINTS))
     assert (batch.seq, batch.t, observer.last_step) == (3, 0.0, 0)
     assert observer.skip_reason(truth(0, POINTS)) == "stale"
+
+
+def observed_steps(observer, truths):
+    """Steps the observer made a batch of, with the truth admission of its process."""
+    guard, rejections = truth_guard(), RejectCounter(None, "rejected world truth")
+    steps = []
+    for t in truths:
+        for admitted in admit_truth(guard, t, rejections):
+            if observer.step(admitted) is not None:
+                steps.append(admitted.step)
+    return steps, rejections.counts
+
+
+def test_a_forged_truth_step_is_refused_and_later_truths_are_observed():
+    # Issue 15, defect 2: one truth of step 2**62 made every later truth "stale".
+    observer = Observer(ObserverSettings("o1", FOV), np.random.default_rng(0))
+    truths = [truth(s, POINTS) for s in range(10)]
+    truths += [truth(2**62, POINTS, t=5.0), truth(3, POINTS, t=1e6)]
+    truths += [truth(s, POINTS) for s in range(10, 20)]
+    steps, rejected = observed_steps(observer, truths)
+    assert steps == list(range(20))
+    assert rejected == {"time_jump": 1}  # the stale step 3 is the observer's to skip
+
+
+def test_a_real_jump_of_the_world_is_observed_after_two_more_truths():
+    observer = Observer(ObserverSettings("o1", FOV), np.random.default_rng(0))
+    truths = [truth(s, POINTS) for s in [*range(10), *range(500, 505), 0, 1]]
+    steps, rejected = observed_steps(observer, truths)
+    assert steps == [*range(10), *range(500, 505), 0, 1] and rejected == {}
 
 
 # --------------------------------------------------------------------------------------
