@@ -29,7 +29,7 @@ from estimator.checkpoint import FusionCheckpoint, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
-from estimator.services.resume import Sourced, fetch_history, replay_plan
+from estimator.services.resume import SequenceGaps, Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
@@ -102,6 +102,7 @@ class FusionService:
         self._resume_t: float | None = None
         self._replay: list[Sourced] = []
         self._replayed: set[tuple[str, int]] = set()
+        self._gaps = SequenceGaps()  # a source's seq skipped some: fetch them (_fill_gap)
         self._replay_last: Snapshot | None = None  # the last replayed snapshot released
         # Resuming: no snapshot is dropped for backlog until the estimator has caught up
         # with the history and the live messages that queued up meanwhile.
@@ -284,12 +285,17 @@ class FusionService:
     def _assemble_loop(self) -> None:
         replay, self._replay = self._replay, []
         try:
-            self._replay_history(replay)
+            snapshots = self._replay_history(replay)
+            if self._resume is not None:
+                self._resume["replayed_messages"] = len(replay)
+                self._resume["replayed_snapshots"] = snapshots
         except Exception:
             log.exception("replaying the history failed; going on with live data")
         self._replay_done.set()
         applied = -1
         while (item := self._inbox.get()) is not _STOP:
+            if item is not _LIVE_CHANGED and self._gaps.missed(item[0], item[1].seq):
+                self._fill_gap(item[0])
             released: list[Snapshot] = []
             with self._live_lock:
                 version, live = self._live_version, frozenset(self._live)
@@ -312,12 +318,19 @@ class FusionService:
             for snapshot in released:
                 self._submit(snapshot)
 
-    def _replay_history(self, messages: list[Sourced]) -> None:
-        """Assemble the history by world time (docs/fusion.md), before any live data."""
+    def _replay_history(self, messages: list[Sourced], what: str = "history replayed") -> int:
+        """Assemble the history by world time (docs/fusion.md), before any live data that
+        came after it; the number of snapshots it released."""
         plan = replay_plan(messages)
         if not plan:
-            return
-        self._replayed = {(source, step.key) for step in plan for source, _ in step.messages}
+            return 0
+        with self._lock:
+            fused = self.assembler.released_t
+        self._replayed = {
+            (source, key)
+            for source, key in self._replayed
+            if fused is None or key > time_key(fused)
+        } | {(source, step.key) for step in plan for source, _ in step.messages}
         snapshots = 0
         last: Snapshot | None = None
         for step in plan:
@@ -329,21 +342,40 @@ class FusionService:
                     except Rejected as exc:
                         self.rejects(exc.reason, f"history: {exc.detail}")
                 if step.complete:
-                    released += self.assembler.flush()
+                    released += self.assembler.flush(through=step.messages[0][1].t)
             if released:
                 last = self._replay_last = released[-1]
             for snapshot in released:
                 self._submit(snapshot, block=True)
             snapshots += len(released)
-        assert self._resume is not None
-        self._resume["replayed_messages"] = len(messages)
-        self._resume["replayed_snapshots"] = snapshots
         log.info(
-            "history replayed: %d messages into %d snapshots, up to t=%s",
+            "%s: %d messages into %d snapshots, up to t=%s",
+            what,
             len(messages),
             snapshots,
             "-" if last is None else f"{last.t:g}",
         )
+        return snapshots
+
+    def _fill_gap(self, source: str) -> None:
+        """A message of ``source`` was missed (its seq skipped some): before going on, fetch
+        every source's history after the fused time and replay what the assembler lacks."""
+        with self._lock:
+            after = self.assembler.released_t
+        if after is None:
+            return  # nothing fused yet: nothing to fill in
+        log.info("gap in %s: fetching the history after t=%g", source, after)
+        try:
+            answer = fetch_history(self.session, after, self.rejects, timeout=self.history_timeout)
+            with self._lock:
+                missing = [(s, m) for s, m in answer.messages if not self.assembler.knows(s, m.t)]
+                self._counts["gap_fills"] += 1
+                self._counts["gap_messages"] += len(missing)
+            if missing:  # as after a restart: nothing dropped for backlog until caught up
+                self._catching_up.set()
+            self._replay_history(missing, "gap filled")
+        except Exception:
+            log.exception("filling the gap in %s failed; going on with live data", source)
 
     def _submit(self, snapshot: Snapshot, block: bool = False) -> None:
         if snapshot.reference or block or self._catching_up.is_set():
@@ -484,6 +516,11 @@ class FusionService:
             "sources": {"live": live, "seen": seen},
             "open_times": open_times,
             "held_aside": held,
+            "gaps": {
+                "noticed": self._gaps.gaps,
+                "fetched": counts.get("gap_fills", 0),
+                "messages": counts.get("gap_messages", 0),
+            },
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
             "update_ms": self.fuser.update_summary(),
             "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),

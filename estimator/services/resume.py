@@ -1,15 +1,18 @@
-"""Resuming the fusion from a checkpoint: ask the sensors' histories for what the fusion
-missed, and put it in the order the live run fused it (docs/fusion.md, "Resuming").
+"""Resuming the fusion from a checkpoint, or filling a gap in its input: ask the sensors'
+histories for what the fusion missed, and put it in the order the live run fused it
+(docs/fusion.md, "Resuming" and "Gaps").
 
 ``fetch_history`` is the zenoh part (one ``get`` per sensor role's history queryable);
 ``replay_plan`` the pure part: the messages grouped by world time, each time's in source
 order, and the times up to which every answering source has reported (those are released
 at once; later ones stay open for the live messages that complete them).
+``SequenceGaps`` notices a gap: a source's sequence number that skips some.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -104,3 +107,37 @@ def replay_plan(messages: Iterable[Sourced]) -> list[ReplayStep]:
         ReplayStep(key, tuple(sorted(by_time[key].items())), key <= complete_until)
         for key in sorted(by_time)
     ]
+
+
+GAP_FETCH_INTERVAL = 1.0
+"""Seconds between two history fetches for gaps at least: a forged sequence number costs
+one query a second, not one per message."""
+
+
+class SequenceGaps:
+    """Each source's last sequence number; ``missed(source, seq)`` says whether messages
+    of ``source`` were missed before this one (its seq skips some: a hung fusion, a cut
+    link, a dropped sample) and a fetch is due (at most one every ``interval`` s). A
+    seq that goes back is a restarted source: it starts afresh, no gap."""
+
+    def __init__(
+        self, interval: float = GAP_FETCH_INTERVAL, clock: Callable[[], float] = time.monotonic
+    ):
+        self.interval, self._clock = interval, clock
+        self._last: dict[str, int] = {}
+        self._fetched: float | None = None
+        self.gaps = 0  # gaps noticed
+        self.unfetched = 0  # gaps noticed too soon after a fetch
+
+    def missed(self, source: str, seq: int) -> bool:
+        last = self._last.get(source)
+        self._last[source] = seq
+        if last is None or seq <= last + 1:
+            return False
+        self.gaps += 1
+        now = self._clock()
+        if self._fetched is not None and now - self._fetched < self.interval:
+            self.unfetched += 1
+            return False
+        self._fetched = now
+        return True
