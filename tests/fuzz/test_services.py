@@ -421,8 +421,10 @@ def test_services_count_every_bad_input_and_then_process_valid_traffic(
 
     o1 = obs_pubs[obs_keys[0]]
     o1.put(batch(0.0))  # released long ago: late
-    o1.put(batch(99.0))  # a new time, open until the glider reports it
-    o1.put(batch(99.0))  # the same source again: duplicate
+    # A new time, open until the glider reports it (near the fused time: one far ahead
+    # would be held aside, swarm.wire.admission), then the same source again: duplicate.
+    o1.put(batch(1.0))
+    o1.put(batch(1.0))
     fusion.wait_for_line(rf"rejected={total + 2} ", WAIT)
 
     # ------------------------------------------------------------------ the counters
