@@ -36,6 +36,7 @@ from robots.glider import Glider
 from robots.mavlink_vehicle import MavlinkVehicle
 from robots.observer import Observer, ObserverSettings
 from swarm.wire import keys, schemas
+from swarm.wire.admission import MAX_HELD
 from swarm.wire.links import Codec
 from swarm.wire.mavlink import MissionItem, mavlink
 from swarm.wire.schemas import SchemaError
@@ -252,7 +253,11 @@ def assembler_inputs(draw):
     patience=st.integers(1, 3),
 )
 def test_assembler_refuses_by_reason_and_stays_bounded(inputs, window, patience):
-    asm = SnapshotAssembler(window, min_observed=3, reference_patience=patience)
+    reported: list[str] = []  # refusals of messages other than the one added (held ones)
+    asm = SnapshotAssembler(
+        window, min_observed=3, reference_patience=patience,
+        reject=lambda reason, detail: reported.append(reason),
+    )  # fmt: skip
     refused = 0
     snapshots = []
     for action, value in inputs:
@@ -265,11 +270,15 @@ def test_assembler_refuses_by_reason_and_stays_bounded(inputs, window, patience)
         except Rejected as exc:
             assert exc.reason in ("late", "duplicate", "too_many_sources")
             refused += 1
-        assert len(asm.open_times) <= window + 1  # memory: the window bounds what is held
+        assert len(asm.open_times) <= window + 1  # memory: the window bounds what is open
+        assert asm.held_aside <= MAX_HELD * schemas.MAX_SOURCES  # and held aside, per source
     snapshots += asm.flush()
     c = asm.counts
-    assert c["late"] + c["duplicate"] + c["too_many_sources"] == refused
-    assert c["accepted"] + refused == sum(action == "add" for action, _ in inputs)
+    assert c["late"] + c["duplicate"] + c["too_many_sources"] + c["time_jump"] == refused + len(
+        reported
+    )
+    adds = sum(action == "add" for action, _ in inputs)
+    assert c["accepted"] + refused + len(reported) + asm.held_aside == adds
     held = 1 if asm._best is not None else 0
     assert c["released"] == (
         c["assembled"] + c["too_few_observed"] + c["reference_incomplete"] + held
