@@ -68,6 +68,7 @@ ZENOH_FREE = (
     "swarm.wire.schemas",
     "swarm.wire.mavlink",
     "swarm.wire.signing",
+    "swarm.wire.admission",
     "swarm.wire.roles",
     "swarm.wire.recording",
     "swarm.wire.tracks.model",
