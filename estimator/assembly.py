@@ -2,6 +2,7 @@
 
 :class:`SnapshotAssembler` groups the sensors' messages by world time, merges particles
 seen twice, releases a time when the window is full or every live source has reported,
+holds aside a time far ahead of the fused time until corroborated (swarm.wire.admission),
 drops late and duplicate messages, and hands on (n, 2) snapshots of the tracked
 particles, a NaN row for one nobody saw; it picks the reference with care so that a
 source that lost one truth cannot leave its region untracked. :func:`decode_source` is
@@ -340,7 +341,7 @@ class SnapshotAssembler:
     ) -> list[Snapshot]:
         """Take one message from ``source`` ("<role>/<id>"; default: ``source_name(message)``);
         returns the snapshots it releases. Raises Rejected (late, duplicate,
-        too_many_sources) without changing anything else. A message far ahead of the
+        too_many_sources) without changing any open time. A message far ahead of the
         fused time is held aside (swarm.wire.admission) and taken only once corroborated;
         held messages given up are counted "time_jump" and passed to ``reject``."""
         source = source_name(message) if source is None else source
