@@ -71,6 +71,7 @@ REJECT_REASONS: Mapping[str, str] = MappingProxyType(
         "late": "a message for a time already released",
         "too_many_sources": "more sources for one time than the assembler accepts",
         "time_jump": "a time far ahead of the fused time, held aside and never corroborated",
+        "too_many_open": "a source that is not live holds a window of open times alone",
     }
 )
 
@@ -247,6 +248,7 @@ COUNTERS = (
     "duplicate",  # refused: second message of one source for one time
     "late",  # refused: time already released
     "too_many_sources",  # refused: the time already has max_sources sources
+    "too_many_open",  # refused: a source not live holds window_steps + 1 open times alone
     "held",  # messages held aside on arrival: far ahead of the fused time (time admission)
     "time_jump",  # held messages refused: refuted by their source, or pushed out
     "released",  # times released (assembled or skipped)
@@ -405,6 +407,18 @@ class SnapshotAssembler:
             raise Rejected(
                 "too_many_sources", f"t={message.t:g} has {self.max_sources} sources already"
             )
+        if (
+            slot is None
+            and self._live
+            and source not in self._live
+            and self._solo_times(source) > self.window_steps
+        ):
+            self.counts["too_many_open"] += 1
+            raise Rejected(
+                "too_many_open",
+                f"{source} (not live) at t={message.t:g}: it holds {self.window_steps + 1} "
+                "open times no live source reported in",
+            )
         if slot is None:
             slot = self._open[key] = _OpenTime(message.t)
         slot.messages[source] = message
@@ -465,7 +479,7 @@ class SnapshotAssembler:
 
     def _release_ready(self) -> list[Snapshot]:
         released: list[Snapshot] = []
-        while len(self._open) > self.window_steps + 1:
+        while self._window_count() > self.window_steps + 1:
             released += self._release(min(self._open), "window")
         if self._live or self._were_live:
             # Every source gone (a replay that ended, its token and last message racing):
@@ -479,6 +493,22 @@ class SnapshotAssembler:
                     if key <= newest:
                         released += self._release(key, "complete")
         return released
+
+    def _window_count(self) -> int:
+        """The open times that count for the window: those a live source reported in (all
+        of them when none is live). A source that is not live cannot push out the times
+        the live ones are still reporting for."""
+        if not self._live:
+            return len(self._open)
+        return sum(not self._live.isdisjoint(slot.messages) for slot in self._open.values())
+
+    def _solo_times(self, source: str) -> int:
+        """Open times ``source`` reported in where no live source did (they do not count
+        for the window, so they are bounded per source instead)."""
+        return sum(
+            source in slot.messages and self._live.isdisjoint(slot.messages)
+            for slot in self._open.values()
+        )
 
     def _release(self, key: int, why: str) -> list[Snapshot]:
         """The snapshots releasing time ``key`` hands on: none, one, or (a reference taken

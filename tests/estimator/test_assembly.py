@@ -307,6 +307,27 @@ def test_far_future_times_are_held_aside_and_never_move_the_fused_time():
     assert asm.held_aside == 7  # the unknown id's: bounded, never corroborated
 
 
+def test_a_source_that_is_not_live_cannot_push_out_the_times_of_the_live_ones():
+    # Near-future times (within the admission's bound) from an unknown id: they do not
+    # count for the window, and it may hold only a window of them alone.
+    asm = SnapshotAssembler(window_steps=2, min_observed=1)
+    asm.set_live(["observer/a", "observer/b"])
+    out = []
+    for step in range(5):
+        for o in ("a", "b"):
+            out += asm.add(batch(o, float(step), [1, 2]))
+    out += asm.add(batch("a", 5.0, [1, 2]))  # b has not reported 5 yet
+    for k in range(3):
+        assert asm.add(batch("evil", 5.1 + 0.1 * k, [1])) == []
+    with rejected("too_many_open"):
+        asm.add(batch("evil", 5.4, [1]))
+    assert asm.add(batch("evil", 5.0, [1])) == []  # in a live source's time: no limit
+    out += asm.add(batch("b", 5.0, [1, 2]))
+    assert [s.t for s in out] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    assert set(out[-1].source_stamps) == {"observer/a", "observer/b", "observer/evil"}
+    assert asm.counts["late"] == 0 and asm.counts["too_many_open"] == 1
+
+
 def test_a_jump_every_live_source_makes_is_taken():
     asm = SnapshotAssembler(window_steps=2, min_observed=1)
     asm.set_live(["observer/a", "observer/b"])

@@ -268,15 +268,16 @@ def test_assembler_refuses_by_reason_and_stays_bounded(inputs, window, patience)
         try:
             snapshots += asm.add(value)
         except Rejected as exc:
-            assert exc.reason in ("late", "duplicate", "too_many_sources")
+            assert exc.reason in ("late", "duplicate", "too_many_sources", "too_many_open")
             refused += 1
-        assert len(asm.open_times) <= window + 1  # memory: the window bounds what is open
+        # Memory: the window bounds the open times, and a window per source not live.
+        alone = {s for slot in asm._open.values() for s in slot.messages} - asm.live
+        assert len(asm.open_times) <= (window + 1) * (1 + len(alone))
         assert asm.held_aside <= MAX_HELD * schemas.MAX_SOURCES  # and held aside, per source
     snapshots += asm.flush()
     c = asm.counts
-    assert c["late"] + c["duplicate"] + c["too_many_sources"] + c["time_jump"] == refused + len(
-        reported
-    )
+    refusals = ("late", "duplicate", "too_many_sources", "too_many_open", "time_jump")
+    assert sum(c[reason] for reason in refusals) == refused + len(reported)
     adds = sum(action == "add" for action, _ in inputs)
     assert c["accepted"] + refused + len(reported) + asm.held_aside == adds
     held = 1 if asm._best is not None else 0
