@@ -355,14 +355,19 @@ class SnapshotAssembler:
             clock=self._last_released,
             live=self._live if self._live_known else None,
         )
+        current = None
         for held_source, held in verdict.refused:
             self.counts["time_jump"] += 1
-            self._report(
-                Rejected(
-                    "time_jump",
-                    f"{held_source} at t={held.t:g}: far ahead of the fused time, not corroborated",
-                )
+            exc = Rejected(
+                "time_jump",
+                f"{held_source} at t={held.t:g}: far ahead of the fused time, not corroborated",
             )
+            if held is message:  # too many sources holding already: this one at once
+                current = exc
+            else:
+                self._report(exc)
+        if current is not None:
+            raise current
         if verdict.held:
             self.counts["held"] += 1
             log.debug("held aside: %s at t=%g (fused time %s)", source, message.t, self._clock())

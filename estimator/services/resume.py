@@ -19,6 +19,7 @@ from typing import Any
 
 from estimator.assembly import Rejected, decode_source, time_key
 from swarm.wire import keys, roles, schemas
+from swarm.wire.admission import MAX_SOURCES
 from swarm.wire.history import AFTER_PARAMETER
 
 log = logging.getLogger(__name__)
@@ -130,8 +131,10 @@ class SequenceGaps:
         self.unfetched = 0  # gaps noticed too soon after a fetch
 
     def missed(self, source: str, seq: int) -> bool:
-        last = self._last.get(source)
+        last = self._last.pop(source, None)  # re-inserted: the most recent last
         self._last[source] = seq
+        if len(self._last) > MAX_SOURCES:  # many forged ids: forget the least recent
+            del self._last[next(iter(self._last))]
         if last is None or seq <= last + 1:
             return False
         self.gaps += 1

@@ -23,6 +23,7 @@ __all__ = [
     "CONFIRM",
     "MAX_HELD",
     "MAX_LEAD",
+    "MAX_SOURCES",
     "PACE_SAMPLES",
     "Pace",
     "StreamGuard",
@@ -45,6 +46,10 @@ MAX_HELD = 8
 
 PACE_SAMPLES = 32
 """Recent increments the pace is the median of (one wild increment cannot move it)."""
+
+MAX_SOURCES = 1024
+"""Sources a TimeAdmission remembers at most (the least recently heard is forgotten; one
+that would hold samples beyond it is refused): many forged ids cannot grow it."""
 
 
 class Pace:
@@ -206,10 +211,16 @@ class TimeAdmission(Generic[T]):
     """
 
     def __init__(
-        self, *, max_lead: float = MAX_LEAD, confirm: int = CONFIRM, max_held: int = MAX_HELD
+        self,
+        *,
+        max_lead: float = MAX_LEAD,
+        confirm: int = CONFIRM,
+        max_held: int = MAX_HELD,
+        max_sources: int = MAX_SOURCES,
     ):
         _check(max_lead, confirm, max_held)
         self.max_lead, self.confirm, self.max_held = max_lead, confirm, max_held
+        self.max_sources = max_sources
         self._pace = Pace()
         self._newest: dict[str, float] = {}
         self._held: dict[str, list[_Held[T]]] = {}
@@ -227,10 +238,12 @@ class TimeAdmission(Generic[T]):
 
     def note(self, source: str, t: float) -> None:
         """``source`` sent a message at ``t`` that was taken (admitted, or replayed)."""
-        previous = self._newest.get(source)
+        previous = self._newest.pop(source, None)  # re-inserted: the most recent last
         if previous is not None:
             self._pace.add(t - previous)
         self._newest[source] = t if previous is None else max(previous, t)
+        if len(self._newest) > self.max_sources:
+            del self._newest[next(iter(self._newest))]
 
     def offer(
         self,
@@ -249,6 +262,8 @@ class TimeAdmission(Generic[T]):
             refuted = tuple(h.item for h in self._held.pop(source, []))
             self.note(source, t)
             return Verdict(admitted=(item,), refused=refuted)
+        if source not in self._held and len(self._held) >= self.max_sources:
+            return Verdict(refused=(item,))
         mine = self._held.setdefault(source, [])
         mine.append(_Held((t,), item))
         mine.sort()

@@ -7,6 +7,7 @@ import numpy as np
 
 from estimator.assembly import SnapshotAssembler
 from estimator.services.resume import SequenceGaps, replay_plan
+from swarm.wire.admission import MAX_SOURCES
 from swarm.wire.schemas import ObservationBatch
 
 
@@ -41,6 +42,9 @@ def test_a_skipped_sequence_number_is_a_gap_and_fetches_are_spaced():
     assert gaps.missed("o2", 9)
     assert not gaps.missed("o1", 0)  # went back: the source restarted, no gap
     assert not gaps.missed("o1", 1)
+    for k in range(2000):  # many forged ids: bounded
+        gaps.missed(f"id{k}", 0)
+    assert len(gaps._last) <= MAX_SOURCES
 
 
 def test_the_assembler_releases_up_to_a_time_and_knows_what_it_has():

@@ -112,3 +112,14 @@ def test_a_single_source_corroborates_itself_and_no_pace_means_no_judgement():
     feed(admission, ["g"], list(range(0, 100, 10)))
     held = [admission.offer("g", 10**6 + 10 * i, i, clock=80, live=["g"]) for i in range(3)]
     assert held[0].held and held[1].held and held[2].admitted == (0, 1, 2)
+
+
+def test_many_forged_ids_cannot_grow_it():
+    admission = TimeAdmission(max_sources=4)
+    clock = feed(admission, ["o1"], list(range(0, 100, 10)))
+    verdicts = [admission.offer(f"id{k}", 10**9, k, clock=clock) for k in range(6)]
+    assert [v.held for v in verdicts] == [True] * 4 + [False] * 2
+    assert [v.refused for v in verdicts[4:]] == [(4,), (5,)]
+    for k in range(10):  # near times from new ids: remembered, the oldest forgotten
+        admission.offer(f"near{k}", 90, k, clock=clock)
+    assert len(admission._newest) == 4 and admission.held == 4
