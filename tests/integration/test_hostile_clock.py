@@ -4,7 +4,7 @@ process hung for 5 s (SIGSTOP) lose no update.
 
 Real processes over loopback: router, world, two overlapping observers and the fusion
 service(s); the attacks come from a plain zenoh client of the test. Each test counts the
-updates the fusion published over the whole world run (its --stats) and, for the hung
+updates the fusion published over the whole world run (its --out counters) and, for the hung
 fusion, compares every set with those of a fusion that ran throughout. Waits are on
 output lines and received sets, with timeouts.
 """
@@ -73,7 +73,7 @@ class Swarm:
     def fusion(self, name: str):
         argv = swarm_command(
             "fusion", *self.connect, "--id", name, "--window", str(self.window),
-            "--stats", str(self.tmp_path / f"{name}.json"),
+            "--out", str(self.tmp_path / f"{name}.json"),
         )  # fmt: skip
         return self.start_process(argv, name=name)
 
