@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 ROLE = "fusion"
 _STOP = object()
 _LIVE_CHANGED = object()
+LEAVE_GRACE = 0.5  # s; a quarter of the 2 s a lost robot must be noticed in
 _REPUBLISH = object()  # the link to the router came back: publish the latest sets again
 
 
@@ -85,6 +86,7 @@ class FusionService:
         self._lock = threading.Lock()  # the assembler and the counters below
         self._live_lock = threading.Lock()
         self._live: set[str] = set()
+        self._leaving: dict[str, tuple[object, float]] = {}  # leaves waiting out LEAVE_GRACE
         self._seen: set[str] = set()
         self._live_version = 0
         self._counts: Counter[str] = Counter()
@@ -272,10 +274,38 @@ class FusionService:
                 pass  # a backlog of snapshots: their own sets go out after the link is back
 
     def _on_join(self, process: Any) -> None:
+        with self._live_lock:
+            leaving = self._leaving.pop(f"{process.role}/{process.id}", None)
+        if leaving is not None:
+            log.info(
+                "%s %s joined again %.2f s after it left (a reconnection, not counted as a leave)",
+                process.role,
+                process.id,
+                time.monotonic() - leaving[1],
+            )
+            return
         self._live_changed(process, joined=True)
 
     def _on_leave(self, process: Any) -> None:
-        self._live_changed(process, joined=False)
+        # A leave counts only if no join follows within LEAVE_GRACE: when the fusion's own
+        # link to the router drops (a hang, a reconnect), every token seems to leave and
+        # join again within milliseconds, and acting on that would release the open times
+        # before the messages still on their way (docs/fusion.md, "Gaps").
+        source = f"{process.role}/{process.id}"
+        pending = (object(), time.monotonic())
+        with self._live_lock:
+            self._leaving[source] = pending
+
+        def apply() -> None:
+            with self._live_lock:
+                if self._leaving.get(source) is not pending:
+                    return  # joined again meanwhile
+                del self._leaving[source]
+            self._live_changed(process, joined=False)
+
+        timer = threading.Timer(LEAVE_GRACE, apply)
+        timer.daemon = True
+        timer.start()
 
     def _live_changed(self, process: Any, joined: bool) -> None:
         if process.role not in self._sources:

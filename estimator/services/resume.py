@@ -115,30 +115,43 @@ GAP_FETCH_INTERVAL = 1.0
 one query a second, not one per message."""
 
 
+STALL = 1.0
+"""Seconds without any message after which the next one starts with a fetch: a hung
+fusion resumes on what its socket still held, and a sensor whose later messages were
+buffered ahead of the others' (small fixes) would push the window past what is missing
+before any sequence number shows the gap. A world that merely paused costs one query."""
+
+
 class SequenceGaps:
     """Each source's last sequence number; ``missed(source, seq)`` says whether messages
-    of ``source`` were missed before this one (its seq skips some: a hung fusion, a cut
-    link, a dropped sample) and a fetch is due (at most one every ``interval`` s). A
-    seq that goes back is a restarted source: it starts afresh, no gap."""
+    were missed before this one (its seq skips some: a hung fusion, a cut link, a dropped
+    sample; or nothing at all came for ``stall`` s) and a fetch is due (at most one every
+    ``interval`` s). A seq that goes back is a restarted source: it starts afresh."""
 
     def __init__(
-        self, interval: float = GAP_FETCH_INTERVAL, clock: Callable[[], float] = time.monotonic
+        self,
+        interval: float = GAP_FETCH_INTERVAL,
+        clock: Callable[[], float] = time.monotonic,
+        stall: float = STALL,
     ):
-        self.interval, self._clock = interval, clock
+        self.interval, self._clock, self.stall = interval, clock, stall
         self._last: dict[str, int] = {}
         self._fetched: float | None = None
+        self._heard: float | None = None  # when the last message came
         self.gaps = 0  # gaps noticed
         self.unfetched = 0  # gaps noticed too soon after a fetch
 
     def missed(self, source: str, seq: int) -> bool:
+        now = self._clock()
+        heard, self._heard = self._heard, now
         last = self._last.pop(source, None)  # re-inserted: the most recent last
         self._last[source] = seq
         if len(self._last) > MAX_SOURCES:  # many forged ids: forget the least recent
             del self._last[next(iter(self._last))]
-        if last is None or seq <= last + 1:
+        skipped = last is not None and seq > last + 1
+        if not skipped and (heard is None or now - heard <= self.stall):
             return False
         self.gaps += 1
-        now = self._clock()
         if self._fetched is not None and now - self._fetched < self.interval:
             self.unfetched += 1
             return False

@@ -43,6 +43,8 @@ def test_a_skipped_sequence_number_is_a_gap_and_fetches_are_spaced():
     assert gaps.missed("o2", 9)
     assert not gaps.missed("o1", 0)  # went back: the source restarted, no gap
     assert not gaps.missed("o1", 1)
+    clock.now = 10.0  # nothing for 8.5 s (a hung fusion): the next message fetches
+    assert gaps.missed("o1", 2) and not gaps.missed("o2", 10)
     for k in range(2000):  # many forged ids: bounded
         gaps.missed(f"id{k}", 0)
     assert len(gaps._last) <= MAX_SOURCES
