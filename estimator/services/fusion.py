@@ -29,7 +29,6 @@ from estimator.checkpoint import FusionCheckpoint, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
-from estimator.services.republish import RecentPublications
 from estimator.services.resume import SequenceGaps, Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
 from swarm.wire.mailbox import drain
@@ -37,7 +36,7 @@ from swarm.wire.presence import PresenceWatcher, declare_presence, live_processe
 from swarm.wire.queries import QueryWorker
 from swarm.wire.rejects import RejectCounter
 from swarm.wire.schemas import SchemaError, SetsQuery
-from swarm.wire.session import undeclare, watch_routers
+from swarm.wire.session import undeclare
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +44,6 @@ ROLE = "fusion"
 _STOP = object()
 _LIVE_CHANGED = object()
 LEAVE_GRACE = 0.5  # s; a quarter of the 2 s a lost robot must be noticed in
-_REPUBLISH = object()  # the link to the router came back: publish the latest sets again
 
 
 class FusionService:
@@ -107,7 +105,6 @@ class FusionService:
         self._replay: list[Sourced] = []
         self._replayed: set[tuple[str, int]] = set()
         self._gaps = SequenceGaps()  # a source's seq skipped some: fetch them (_fill_gap)
-        self._recent = RecentPublications()  # sent again after the router link came back
         self._replay_last: Snapshot | None = None  # the last replayed snapshot released
         # Resuming: no snapshot is dropped for backlog until the estimator has caught up
         # with the history and the live messages that queued up meanwhile.
@@ -164,7 +161,6 @@ class FusionService:
             callback = self._sample_callback(name, source)
             self._declared.append(session.declare_subscriber(source.channel.wildcard(), callback))
         self._token = declare_presence(session, ROLE, self.process_id)
-        self._declared.append(watch_routers(session, self._router_changed))
         if self._resume_t is not None:
             try:
                 self._replay = self._fetch_history(self._resume_t)
@@ -265,13 +261,6 @@ class FusionService:
                 self.rejects("inbox_full", f"{key}: the assembler is {self._inbox.maxsize} behind")
 
         return on_sample
-
-    def _router_changed(self, zid: str, connected: bool) -> None:
-        if connected:  # the estimator thread publishes again what may have been lost
-            try:
-                self._work.put_nowait(_REPUBLISH)
-            except queue.Full:
-                pass  # a backlog of snapshots: their own sets go out after the link is back
 
     def _on_join(self, process: Any) -> None:
         with self._live_lock:
@@ -431,9 +420,6 @@ class FusionService:
 
     def _estimate_loop(self) -> None:
         while (snapshot := self._work.get()) is not _STOP:
-            if snapshot is _REPUBLISH:
-                self._republish()
-                continue
             try:
                 self._estimate(snapshot)
             except Exception:
@@ -467,9 +453,7 @@ class FusionService:
             )
         else:
             assert sets is not None
-            payload = sets.to_bytes()
-            self._publisher.put(payload)
-            self._recent.add(payload, time.monotonic())
+            self._publisher.put(sets.to_bytes())
             with self._lock:
                 self._counts["updates_published"] += 1
             log.debug(
@@ -487,17 +471,6 @@ class FusionService:
             self._since_checkpoint += 1
             if snapshot.reference or self._since_checkpoint >= self.checkpoints.every:
                 self._offer_checkpoint(snapshot)
-
-    def _republish(self) -> None:
-        """Publish again the sets of the last moments: a hung fusion that resumes fuses and
-        publishes before it notices its link is gone, and those sets never left."""
-        payloads = self._recent.since(time.monotonic())
-        for payload in payloads:
-            self._publisher.put(payload)
-        with self._lock:
-            self._counts["republished"] += len(payloads)
-        if payloads:
-            log.info("link to the router back: published the last %d sets again", len(payloads))
 
     def _offer_checkpoint(self, snapshot: Snapshot) -> None:
         """Hand the state after ``snapshot`` to the writer (the estimator thread only)."""
@@ -562,7 +535,6 @@ class FusionService:
             "snapshots_fused": self.fuser.fused,
             "reference_fallbacks": a["reference_fallback"],
             "updates_published": counts.get("updates_published", 0),
-            "republished": counts.get("republished", 0),
             "estimator_errors": counts.get("estimator_errors", 0),
             "tracked_particles": 0 if tracked is None else int(tracked.size),
             "untracked_particles": a["untracked"],

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 
 from estimator.assembly import SnapshotAssembler
-from estimator.services.republish import RecentPublications
 from estimator.services.resume import SequenceGaps, replay_plan
 from swarm.wire.admission import MAX_SOURCES
 from swarm.wire.schemas import ObservationBatch
@@ -80,13 +79,3 @@ def test_a_gap_replay_adds_only_what_the_assembler_lacks():
         for source, message in step.messages:
             out += asm.add(message, source)
     assert [s.t for s in out] == [2.0, 3.0] and asm.counts["duplicate"] == 0
-
-
-def test_the_sets_of_the_last_moments_are_kept_to_publish_again():
-    recent = RecentPublications(limit=3, window=2.0)
-    for at, payload in ((0.0, b"a"), (10.0, b"b"), (11.0, b"c"), (11.5, b"d")):
-        recent.add(payload, at)
-    # A hung fusion: "a" went out before the hang, "b".."d" after it, before its session
-    # noticed the link was gone; the ring keeps the last 3.
-    assert recent.since(12.0) == [b"b", b"c", b"d"]
-    assert recent.since(13.0) == [b"c", b"d"]
