@@ -25,16 +25,27 @@ from estimator.assembly import (
     decode_source,
     time_key,
 )
-from estimator.checkpoint import FusionCheckpoint, restore_assembler
+from estimator.checkpoint import FusionCheckpoint, WorldCheck, restore_assembler
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
+from estimator.services.limits import (
+    MAX_LIVE_SOURCES,
+    QUERIERS,
+    QUERY_NICE,
+    QUERY_POINT_BYTES,
+    message_budgets,
+    waited_for,
+)
+from estimator.services.limits import query_budgets as query_budgets_
 from estimator.services.resume import SequenceGaps, Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
+from swarm.wire.budgets import SourceBudgets
+from swarm.wire.guard import GuardedSubscriber
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
 from swarm.wire.queries import QueryWorker
-from swarm.wire.rejects import RejectCounter
+from swarm.wire.rejects import LogThrottle, RejectCounter
 from swarm.wire.schemas import SchemaError, SetsQuery
 from swarm.wire.session import undeclare
 
@@ -69,6 +80,9 @@ class FusionService:
         checkpoints: CheckpointWriter | None = None,
         history_wait: float = 2.0,
         history_timeout: float = 10.0,
+        budgets: SourceBudgets | None = None,
+        query_budgets: SourceBudgets | None = None,
+        stop: threading.Event | None = None,
     ):
         self.session = session
         self.fuser = fuser
@@ -79,19 +93,26 @@ class FusionService:
         self._skips = RejectCounter(log, "skipped snapshot", interval=warn_interval)
         self._query_warnings = RejectCounter(log, "refused query", interval=warn_interval)
         self._sources = {r.name: r.source for r in roles.sources()}
+        # Per-sender budgets, checked before a sample is decoded (docs/fusion.md).
+        self.budgets = budgets if budgets is not None else message_budgets()
+        self.query_budgets = query_budgets if query_budgets is not None else query_budgets_()
         self._inbox: queue.Queue[Any] = queue.Queue(maxsize=inbox_size)
         self._work: queue.Queue[Any] = queue.Queue(maxsize=backlog)
         self._lock = threading.Lock()  # the assembler and the counters below
         self._live_lock = threading.Lock()
-        self._live: set[str] = set()
+        self._live: dict[str, None] = {}  # in the order they joined
         self._leaving: dict[str, tuple[object, float]] = {}  # leaves waiting out LEAVE_GRACE
         self._seen: set[str] = set()
+        self._reported: set[str] = set()  # sources that sent data (the assembler thread's)
+        self._presence_ignored = 0  # tokens beyond MAX_LIVE_SOURCES
+        self._presence_lines = LogThrottle(warn_interval, burst=10)
         self._live_version = 0
         self._counts: Counter[str] = Counter()
         self._fused_generation: int | None = None
         self._started = time.monotonic()
         self._threads: list[threading.Thread] = []
         self._declared: list[Any] = []
+        self._guards: dict[str, GuardedSubscriber] = {}
         self._queries: QueryWorker | None = None
         self._publisher: Any = None
         self._watcher: PresenceWatcher | None = None
@@ -113,6 +134,11 @@ class FusionService:
         self._resume: dict[str, Any] | None = None
         self._heard_cond = threading.Condition()
         self._heard: set[str] | None = None  # sources heard live, while catching up
+        # Resuming: whether the live world goes on from the checkpoint; if it does not,
+        # the problem is kept here and ``stop`` is set (the command exits 1).
+        self._world_check: WorldCheck | None = None
+        self.checkpoint_problem: str | None = None
+        self._stop = stop
 
     # ------------------------------------------------------------------ resuming
 
@@ -125,6 +151,7 @@ class FusionService:
         restore_assembler(self.assembler, checkpoint)
         self._fused_generation = self.assembler.generation
         self._resume_t = checkpoint.t
+        self._world_check = WorldCheck(checkpoint)
         self._catching_up.set()
         self._resume = {
             "from_t": checkpoint.t,
@@ -154,12 +181,17 @@ class FusionService:
         self._queries = QueryWorker(
             session, keys.FUSION_QUERY_KEY, self._answer, max_waiting=256,
             busy=b"fusion busy: too many queries waiting", name="fusion queries",
+            admit=self._admit_query, nice=QUERY_NICE,
         )  # fmt: skip
         self._watcher = PresenceWatcher(session, on_join=self._on_join, on_leave=self._on_leave)
         for name, source in self._sources.items():
             assert source is not None
             callback = self._sample_callback(name, source)
-            self._declared.append(session.declare_subscriber(source.channel.wildcard(), callback))
+            # Within budget only: a flooding key is shut out at the router (swarm.wire.guard).
+            self._guards[name] = GuardedSubscriber(
+                session, source.channel.wildcard(), callback, self.budgets, self.rejects
+            )
+            self._declared.append(self._guards[name])
         self._token = declare_presence(session, ROLE, self.process_id)
         if self._resume_t is not None:
             try:
@@ -227,7 +259,8 @@ class FusionService:
             self._queries.close(b"fusion stopping")
         if self.checkpoints is not None:
             final = None
-            if self._since_checkpoint and self._last_fused is not None:
+            mismatched = self.checkpoint_problem is not None  # keep the file as it was
+            if self._since_checkpoint and self._last_fused is not None and not mismatched:
                 try:
                     final = self.fuser.checkpoint(self._last_fused)
                 except ValueError as exc:
@@ -250,6 +283,9 @@ class FusionService:
             except Exception as exc:  # a gap in the checks: still a refusal, never a crash
                 self.rejects("internal", f"{key}: {type(exc).__name__}: {exc}")
                 return
+            check = self._world_check
+            if check is not None and not check.decided:
+                self._check_world(check, message)
             if self._heard is not None:  # catching up: note who has been heard live
                 with self._heard_cond:
                     if self._heard is not None:
@@ -261,6 +297,14 @@ class FusionService:
                 self.rejects("inbox_full", f"{key}: the assembler is {self._inbox.maxsize} behind")
 
         return on_sample
+
+    def _check_world(self, check: WorldCheck, message: Any) -> None:
+        problem = check.see(message.t, getattr(message, "ids", None))
+        if problem is not None:
+            self.checkpoint_problem = problem
+            log.error("the checkpoint does not fit the running world: %s", problem)
+            if self._stop is not None:
+                self._stop.set()
 
     def _on_join(self, process: Any) -> None:
         with self._live_lock:
@@ -283,7 +327,12 @@ class FusionService:
         source = f"{process.role}/{process.id}"
         pending = (object(), time.monotonic())
         with self._live_lock:
-            self._leaving[source] = pending
+            live = process.role in self._sources and source in self._live
+            if live:  # a bounded set (MAX_LIVE_SOURCES): so are the timers
+                self._leaving[source] = pending
+        if not live:
+            self._live_changed(process, joined=False)
+            return
 
         def apply() -> None:
             with self._live_lock:
@@ -300,11 +349,28 @@ class FusionService:
         if process.role not in self._sources:
             return
         source = f"{process.role}/{process.id}"
+        with self._live_lock:  # anyone may declare tokens: a bounded set is followed
+            if joined and source not in self._live and len(self._live) >= MAX_LIVE_SOURCES:
+                self._presence_ignored += 1
+                return
+        guard = self._guards.get(process.role)
+        if joined and guard is not None:  # a live sensor is subscribed to even mid-flood
+            channel = self._sources[process.role]
+            assert channel is not None
+            guard.allow(channel.channel.key(id=process.id))
         with self._live_lock:
-            (self._live.add if joined else self._live.discard)(source)
-            self._seen.add(source)
+            if joined:
+                self._live.setdefault(source)
+            else:
+                self._live.pop(source, None)
+            if len(self._seen) < MAX_LIVE_SOURCES:
+                self._seen.add(source)
             self._live_version += 1
-        log.info("%s %s %s", process.role, process.id, "joined" if joined else "left")
+        change = "joined" if joined else "left"
+        left_out = self._presence_lines.allow(change)
+        if left_out is not None:
+            more = f" ({left_out} more {change} since, not logged)" if left_out else ""
+            log.info("%s %s %s%s", process.role, process.id, change, more)
         try:
             self._inbox.put_nowait(_LIVE_CHANGED)
         except queue.Full:
@@ -328,12 +394,18 @@ class FusionService:
                 self._fill_gap(item[0])
             released: list[Snapshot] = []
             with self._live_lock:
-                version, live = self._live_version, frozenset(self._live)
+                version, live = self._live_version, tuple(self._live)
             with self._lock:
                 try:
+                    if item is not _LIVE_CHANGED and item[0] not in self._reported:
+                        self._reported.add(item[0])  # waited for from now on
+                        applied = -1
                     if version != applied:
                         applied = version
-                        released += self.assembler.set_live(live)
+                        tracking = self.assembler.tracked_ids is not None
+                        released += self.assembler.set_live(
+                            waited_for(live, self._reported, tracking)
+                        )
                     if item is not _LIVE_CHANGED:
                         source, message = item
                         if (source, time_key(message.t)) in self._replayed:
@@ -482,6 +554,17 @@ class FusionService:
             return
         self._since_checkpoint = 0
 
+    def _admit_query(self, query: Any) -> bytes | None:
+        """In the zenoh callback: the query budget, on the points its size can hold (8-byte
+        coordinates), before anything is copied or decoded."""
+        payload = query.payload
+        points = 0 if payload is None else len(payload) // QUERY_POINT_BYTES
+        over = self.query_budgets.admit(QUERIERS, points)
+        if over is None:
+            return None
+        self._query_warnings(over, f"a query of up to {points} points")
+        return b"fusion busy: query budget spent, ask again later"
+
     def _answer(self, query: Any) -> None:
         payload = query.payload
         data = b"" if payload is None else payload.to_bytes()
@@ -514,8 +597,9 @@ class FusionService:
             held = self.assembler.held_aside
         with self._live_lock:
             live, seen = sorted(self._live), sorted(self._seen)
+            ignored = self._presence_ignored
         rejected = self.rejects.counts
-        busy = 0 if self._queries is None else self._queries.refused
+        busy = 0 if self._queries is None else self._queries.refused + self._queries.over_budget
         return {
             "id": self.process_id,
             "uptime_s": round(time.monotonic() - self._started, 3),
@@ -544,6 +628,7 @@ class FusionService:
                 "refused": counts.get("queries_refused", 0) + busy,
             },
             "sources": {"live": live, "seen": seen},
+            "presence_ignored": ignored,
             "open_times": open_times,
             "held_aside": held,
             "gaps": {
