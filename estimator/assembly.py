@@ -2,6 +2,7 @@
 
 :class:`SnapshotAssembler` groups the sensors' messages by world time, merges particles
 seen twice, releases a time when the window is full or every live source has reported,
+holds aside a time far ahead of the fused time until corroborated (swarm.wire.admission),
 drops late and duplicate messages, and hands on (n, 2) snapshots of the tracked
 particles, a NaN row for one nobody saw; it picks the reference with care so that a
 source that lost one truth cannot leave its region untracked. :func:`decode_source` is
@@ -12,13 +13,14 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
 
 from swarm.wire import keys, roles, schemas
+from swarm.wire.admission import MAX_LEAD, TimeAdmission
 from swarm.wire.roles import Source
 from swarm.wire.schemas import TIME_QUANTUM, GliderFix, ObservationBatch, SchemaError
 
@@ -68,6 +70,8 @@ REJECT_REASONS: Mapping[str, str] = MappingProxyType(
         "duplicate": "a second message from one source for one time",
         "late": "a message for a time already released",
         "too_many_sources": "more sources for one time than the assembler accepts",
+        "time_jump": "a time far ahead of the fused time, held aside and never corroborated",
+        "too_many_open": "a source that is not live holds a window of open times alone",
     }
 )
 
@@ -244,6 +248,9 @@ COUNTERS = (
     "duplicate",  # refused: second message of one source for one time
     "late",  # refused: time already released
     "too_many_sources",  # refused: the time already has max_sources sources
+    "too_many_open",  # refused: a source not live holds window_steps + 1 open times alone
+    "held",  # messages held aside on arrival: far ahead of the fused time (time admission)
+    "time_jump",  # held messages refused: refuted by their source, or pushed out
     "released",  # times released (assembled or skipped)
     "assembled",  # snapshots handed on (the reference included)
     "too_few_observed",  # released snapshots skipped: fewer than min_observed particles
@@ -270,6 +277,8 @@ class SnapshotAssembler:
         min_observed: int = 10,
         max_sources: int = schemas.MAX_SOURCES,
         reference_patience: int = REFERENCE_PATIENCE,
+        max_lead: float = MAX_LEAD,
+        reject: Callable[[str, str], None] | None = None,
     ):
         for name, value, low in (
             ("window_steps", window_steps, 0),
@@ -283,6 +292,13 @@ class SnapshotAssembler:
         self.min_observed = min_observed
         self.max_sources = max_sources
         self.reference_patience = reference_patience
+        # How a refusal of a message other than the one being added is reported (a held
+        # message given up, one of a corroborated jump): the service's reject counter.
+        self.reject = reject
+        # Sources lead the fused time by up to a window of times: the bound must exceed it.
+        self._admission: TimeAdmission[tuple[str, ObservationBatch | GliderFix]] = TimeAdmission(
+            max_lead=max(float(max_lead), 2.0 * (window_steps + 1))
+        )
         self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self._open: dict[int, _OpenTime] = {}
         self._live: frozenset[str] = frozenset()
@@ -308,6 +324,11 @@ class SnapshotAssembler:
         return [self._open[k].t for k in sorted(self._open)]
 
     @property
+    def held_aside(self) -> int:
+        """Messages held aside now (far ahead of the fused time, not yet corroborated)."""
+        return self._admission.held
+
+    @property
     def live(self) -> frozenset[str]:
         return self._live
 
@@ -322,9 +343,63 @@ class SnapshotAssembler:
     ) -> list[Snapshot]:
         """Take one message from ``source`` ("<role>/<id>"; default: ``source_name(message)``);
         returns the snapshots it releases. Raises Rejected (late, duplicate,
-        too_many_sources) without changing anything else."""
+        too_many_sources) without changing any open time. A message far ahead of the
+        fused time is held aside (swarm.wire.admission) and taken only once corroborated;
+        held messages given up are counted "time_jump" and passed to ``reject``."""
         source = source_name(message) if source is None else source
         key = time_key(message.t)
+        verdict = self._admission.offer(
+            source,
+            key,
+            (source, message),
+            clock=self._last_released,
+            live=self._live if self._live_known else None,
+        )
+        current = None
+        for held_source, held in verdict.refused:
+            self.counts["time_jump"] += 1
+            exc = Rejected(
+                "time_jump",
+                f"{held_source} at t={held.t:g}: far ahead of the fused time, not corroborated",
+            )
+            if held is message:  # too many sources holding already: this one at once
+                current = exc
+            else:
+                self._report(exc)
+        if current is not None:
+            raise current
+        if verdict.held:
+            self.counts["held"] += 1
+            log.debug("held aside: %s at t=%g (fused time %s)", source, message.t, self._clock())
+            return []
+        if len(verdict.admitted) == 1:
+            return self._take(message, source, key)
+        log.warning(
+            "a jump of the clock corroborated by %s: taking %d held messages from t=%g",
+            ", ".join(sorted({s for s, _ in verdict.admitted})),
+            len(verdict.admitted),
+            verdict.admitted[0][1].t,
+        )
+        released: list[Snapshot] = []
+        for held_source, held in verdict.admitted:
+            try:
+                released += self._take(held, held_source, time_key(held.t))
+            except Rejected as exc:  # counted by _take
+                self._report(exc)
+        return released
+
+    def _clock(self) -> str:
+        return "none" if self.released_t is None else f"{self.released_t:g}"
+
+    def _report(self, exc: Rejected) -> None:
+        """Report the refusal of a message that is not the one being added."""
+        if self.reject is not None:
+            self.reject(exc.reason, exc.detail)
+        else:
+            log.warning("%s", exc)
+
+    def _take(self, message: ObservationBatch | GliderFix, source: str, key: int) -> list[Snapshot]:
+        """Put ``message`` into its open time (Rejected: late, duplicate, too many)."""
         if self._last_released is not None and key <= self._last_released:
             self.counts["late"] += 1
             raise Rejected("late", f"{source} at t={message.t:g}: that time is released")
@@ -336,6 +411,18 @@ class SnapshotAssembler:
             self.counts["too_many_sources"] += 1
             raise Rejected(
                 "too_many_sources", f"t={message.t:g} has {self.max_sources} sources already"
+            )
+        if (
+            slot is None
+            and self._live
+            and source not in self._live
+            and self._solo_times(source) > self.window_steps
+        ):
+            self.counts["too_many_open"] += 1
+            raise Rejected(
+                "too_many_open",
+                f"{source} (not live) at t={message.t:g}: it holds {self.window_steps + 1} "
+                "open times no live source reported in",
             )
         if slot is None:
             slot = self._open[key] = _OpenTime(message.t)
@@ -351,9 +438,26 @@ class SnapshotAssembler:
         self._were_live = self._were_live or bool(self._live)
         return self._release_ready()
 
-    def flush(self) -> list[Snapshot]:
-        """Release every open time, oldest first."""
-        return [s for key in sorted(self._open) for s in self._release(key, "flush")]
+    def flush(self, through: float | None = None) -> list[Snapshot]:
+        """Release every open time (up to ``through``, when given), oldest first."""
+        last = None if through is None else time_key(through)
+        keys_ = [key for key in sorted(self._open) if last is None or key <= last]
+        return [s for key in keys_ for s in self._release(key, "flush")]
+
+    @property
+    def released_t(self) -> float | None:
+        """The newest world time released (the fused time), None before any."""
+        last = self._last_released
+        return None if last is None else last * TIME_QUANTUM
+
+    def knows(self, source: str, t: float) -> bool:
+        """Whether a message of ``source`` at ``t`` would add nothing: its time is released
+        already, or ``source`` has reported for it (a history reply the live run had)."""
+        key = time_key(t)
+        if self._last_released is not None and key <= self._last_released:
+            return True
+        slot = self._open.get(key)
+        return slot is not None and source in slot.messages
 
     def resume(self, tracked_ids: np.ndarray, last_released_t: float, next_index: int) -> None:
         """Go on where another assembler stopped (a checkpoint): tracking ``tracked_ids``
@@ -380,7 +484,7 @@ class SnapshotAssembler:
 
     def _release_ready(self) -> list[Snapshot]:
         released: list[Snapshot] = []
-        while len(self._open) > self.window_steps + 1:
+        while self._window_count() > self.window_steps + 1:
             released += self._release(min(self._open), "window")
         if self._live or self._were_live:
             # Every source gone (a replay that ended, its token and last message racing):
@@ -394,6 +498,22 @@ class SnapshotAssembler:
                     if key <= newest:
                         released += self._release(key, "complete")
         return released
+
+    def _window_count(self) -> int:
+        """The open times that count for the window: those a live source reported in (all
+        of them when none is live). A source that is not live cannot push out the times
+        the live ones are still reporting for."""
+        if not self._live:
+            return len(self._open)
+        return sum(not self._live.isdisjoint(slot.messages) for slot in self._open.values())
+
+    def _solo_times(self, source: str) -> int:
+        """Open times ``source`` reported in where no live source did (they do not count
+        for the window, so they are bounded per source instead)."""
+        return sum(
+            source in slot.messages and self._live.isdisjoint(slot.messages)
+            for slot in self._open.values()
+        )
 
     def _release(self, key: int, why: str) -> list[Snapshot]:
         """The snapshots releasing time ``key`` hands on: none, one, or (a reference taken

@@ -38,7 +38,7 @@ from estimator.services.limits import (
     waited_for,
 )
 from estimator.services.limits import query_budgets as query_budgets_
-from estimator.services.resume import Sourced, fetch_history, replay_plan
+from estimator.services.resume import SequenceGaps, Sourced, fetch_history, replay_plan
 from swarm.wire import keys, roles, schemas
 from swarm.wire.budgets import SourceBudgets
 from swarm.wire.guard import GuardedSubscriber
@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 ROLE = "fusion"
 _STOP = object()
 _LIVE_CHANGED = object()
+LEAVE_GRACE = 0.5  # s; a quarter of the 2 s a lost robot must be noticed in
 
 
 class FusionService:
@@ -88,6 +89,7 @@ class FusionService:
         self.assembler = assembler
         self.process_id = keys.validate_id(process_id, "fusion id")
         self.rejects = RejectCounter(log, "rejected message", interval=warn_interval)
+        self.assembler.reject = self.rejects  # held messages it gives up (time admission)
         self._skips = RejectCounter(log, "skipped snapshot", interval=warn_interval)
         self._query_warnings = RejectCounter(log, "refused query", interval=warn_interval)
         self._sources = {r.name: r.source for r in roles.sources()}
@@ -99,6 +101,7 @@ class FusionService:
         self._lock = threading.Lock()  # the assembler and the counters below
         self._live_lock = threading.Lock()
         self._live: dict[str, None] = {}  # in the order they joined
+        self._leaving: dict[str, tuple[object, float]] = {}  # leaves waiting out LEAVE_GRACE
         self._seen: set[str] = set()
         self._reported: set[str] = set()  # sources that sent data (the assembler thread's)
         self._presence_ignored = 0  # tokens beyond MAX_LIVE_SOURCES
@@ -122,6 +125,7 @@ class FusionService:
         self._resume_t: float | None = None
         self._replay: list[Sourced] = []
         self._replayed: set[tuple[str, int]] = set()
+        self._gaps = SequenceGaps()  # a source's seq skipped some: fetch them (_fill_gap)
         self._replay_last: Snapshot | None = None  # the last replayed snapshot released
         # Resuming: no snapshot is dropped for backlog until the estimator has caught up
         # with the history and the live messages that queued up meanwhile.
@@ -303,10 +307,43 @@ class FusionService:
                 self._stop.set()
 
     def _on_join(self, process: Any) -> None:
+        with self._live_lock:
+            leaving = self._leaving.pop(f"{process.role}/{process.id}", None)
+        if leaving is not None:
+            log.info(
+                "%s %s joined again %.2f s after it left (a reconnection, not counted as a leave)",
+                process.role,
+                process.id,
+                time.monotonic() - leaving[1],
+            )
+            return
         self._live_changed(process, joined=True)
 
     def _on_leave(self, process: Any) -> None:
-        self._live_changed(process, joined=False)
+        # A leave counts only if no join follows within LEAVE_GRACE: when the fusion's own
+        # link to the router drops (a hang, a reconnect), every token seems to leave and
+        # join again within milliseconds, and acting on that would release the open times
+        # before the messages still on their way (docs/fusion.md, "Gaps").
+        source = f"{process.role}/{process.id}"
+        pending = (object(), time.monotonic())
+        with self._live_lock:
+            live = process.role in self._sources and source in self._live
+            if live:  # a bounded set (MAX_LIVE_SOURCES): so are the timers
+                self._leaving[source] = pending
+        if not live:
+            self._live_changed(process, joined=False)
+            return
+
+        def apply() -> None:
+            with self._live_lock:
+                if self._leaving.get(source) is not pending:
+                    return  # joined again meanwhile
+                del self._leaving[source]
+            self._live_changed(process, joined=False)
+
+        timer = threading.Timer(LEAVE_GRACE, apply)
+        timer.daemon = True
+        timer.start()
 
     def _live_changed(self, process: Any, joined: bool) -> None:
         if process.role not in self._sources:
@@ -344,12 +381,17 @@ class FusionService:
     def _assemble_loop(self) -> None:
         replay, self._replay = self._replay, []
         try:
-            self._replay_history(replay)
+            snapshots = self._replay_history(replay)
+            if self._resume is not None:
+                self._resume["replayed_messages"] = len(replay)
+                self._resume["replayed_snapshots"] = snapshots
         except Exception:
             log.exception("replaying the history failed; going on with live data")
         self._replay_done.set()
         applied = -1
         while (item := self._inbox.get()) is not _STOP:
+            if item is not _LIVE_CHANGED and self._gaps.missed(item[0], item[1].seq):
+                self._fill_gap(item[0])
             released: list[Snapshot] = []
             with self._live_lock:
                 version, live = self._live_version, tuple(self._live)
@@ -378,12 +420,19 @@ class FusionService:
             for snapshot in released:
                 self._submit(snapshot)
 
-    def _replay_history(self, messages: list[Sourced]) -> None:
-        """Assemble the history by world time (docs/fusion.md), before any live data."""
+    def _replay_history(self, messages: list[Sourced], what: str = "history replayed") -> int:
+        """Assemble the history by world time (docs/fusion.md), before any live data that
+        came after it; the number of snapshots it released."""
         plan = replay_plan(messages)
         if not plan:
-            return
-        self._replayed = {(source, step.key) for step in plan for source, _ in step.messages}
+            return 0
+        with self._lock:
+            fused = self.assembler.released_t
+        self._replayed = {
+            (source, key)
+            for source, key in self._replayed
+            if fused is None or key > time_key(fused)
+        } | {(source, step.key) for step in plan for source, _ in step.messages}
         snapshots = 0
         last: Snapshot | None = None
         for step in plan:
@@ -395,21 +444,40 @@ class FusionService:
                     except Rejected as exc:
                         self.rejects(exc.reason, f"history: {exc.detail}")
                 if step.complete:
-                    released += self.assembler.flush()
+                    released += self.assembler.flush(through=step.messages[0][1].t)
             if released:
                 last = self._replay_last = released[-1]
             for snapshot in released:
                 self._submit(snapshot, block=True)
             snapshots += len(released)
-        assert self._resume is not None
-        self._resume["replayed_messages"] = len(messages)
-        self._resume["replayed_snapshots"] = snapshots
         log.info(
-            "history replayed: %d messages into %d snapshots, up to t=%s",
+            "%s: %d messages into %d snapshots, up to t=%s",
+            what,
             len(messages),
             snapshots,
             "-" if last is None else f"{last.t:g}",
         )
+        return snapshots
+
+    def _fill_gap(self, source: str) -> None:
+        """A message of ``source`` was missed (its seq skipped some): before going on, fetch
+        every source's history after the fused time and replay what the assembler lacks."""
+        with self._lock:
+            after = self.assembler.released_t
+        if after is None:
+            return  # nothing fused yet: nothing to fill in
+        log.info("gap in %s: fetching the history after t=%g", source, after)
+        try:
+            answer = fetch_history(self.session, after, self.rejects, timeout=self.history_timeout)
+            with self._lock:
+                missing = [(s, m) for s, m in answer.messages if not self.assembler.knows(s, m.t)]
+                self._counts["gap_fills"] += 1
+                self._counts["gap_messages"] += len(missing)
+            if missing:  # as after a restart: nothing dropped for backlog until caught up
+                self._catching_up.set()
+            self._replay_history(missing, "gap filled")
+        except Exception:
+            log.exception("filling the gap in %s failed; going on with live data", source)
 
     def _submit(self, snapshot: Snapshot, block: bool = False) -> None:
         if snapshot.reference or block or self._catching_up.is_set():
@@ -519,13 +587,14 @@ class FusionService:
         """The counters, as written to ``--out`` (docs/fusion.md lists them).
 
         ``received`` = ``accepted`` + the sum of ``rejected`` (by reason; "late" and
-        "duplicate" included).
+        "duplicate" included) + ``held_aside`` (far-future messages not judged yet).
         """
         with self._lock:
             a = dict(self.assembler.counts)
             counts = dict(self._counts)
             tracked = self.assembler.tracked_ids
             open_times = len(self.assembler.open_times)
+            held = self.assembler.held_aside
         with self._live_lock:
             live, seen = sorted(self._live), sorted(self._seen)
             ignored = self._presence_ignored
@@ -534,7 +603,7 @@ class FusionService:
         return {
             "id": self.process_id,
             "uptime_s": round(time.monotonic() - self._started, 3),
-            "received": a["accepted"] + sum(rejected.values()),
+            "received": a["accepted"] + sum(rejected.values()) + held,
             "accepted": a["accepted"],
             "rejected": rejected,
             "late_dropped": a["late"],
@@ -561,6 +630,12 @@ class FusionService:
             "sources": {"live": live, "seen": seen},
             "presence_ignored": ignored,
             "open_times": open_times,
+            "held_aside": held,
+            "gaps": {
+                "noticed": self._gaps.gaps,
+                "fetched": counts.get("gap_fills", 0),
+                "messages": counts.get("gap_messages", 0),
+            },
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
             "update_ms": self.fuser.update_summary(),
             "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),

@@ -1,21 +1,25 @@
-"""Resuming the fusion from a checkpoint: ask the sensors' histories for what the fusion
-missed, and put it in the order the live run fused it (docs/fusion.md, "Resuming").
+"""Resuming the fusion from a checkpoint, or filling a gap in its input: ask the sensors'
+histories for what the fusion missed, and put it in the order the live run fused it
+(docs/fusion.md, "Resuming" and "Gaps").
 
 ``fetch_history`` is the zenoh part (one ``get`` per sensor role's history queryable);
 ``replay_plan`` the pure part: the messages grouped by world time, each time's in source
 order, and the times up to which every answering source has reported (those are released
 at once; later ones stay open for the live messages that complete them).
+``SequenceGaps`` notices a gap: a source's sequence number that skips some.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 from estimator.assembly import Rejected, decode_source, time_key
 from swarm.wire import keys, roles, schemas
+from swarm.wire.admission import MAX_SOURCES
 from swarm.wire.history import AFTER_PARAMETER
 
 log = logging.getLogger(__name__)
@@ -104,3 +108,52 @@ def replay_plan(messages: Iterable[Sourced]) -> list[ReplayStep]:
         ReplayStep(key, tuple(sorted(by_time[key].items())), key <= complete_until)
         for key in sorted(by_time)
     ]
+
+
+GAP_FETCH_INTERVAL = 1.0
+"""Seconds between two history fetches for gaps at least: a forged sequence number costs
+one query a second, not one per message."""
+
+
+STALL = 1.0
+"""Seconds without any message after which the next one starts with a fetch: a hung
+fusion resumes on what its socket still held, and a sensor whose later messages were
+buffered ahead of the others' (small fixes) would push the window past what is missing
+before any sequence number shows the gap. A world that merely paused costs one query."""
+
+
+class SequenceGaps:
+    """Each source's last sequence number; ``missed(source, seq)`` says whether messages
+    were missed before this one (its seq skips some: a hung fusion, a cut link, a dropped
+    sample; or nothing at all came for ``stall`` s) and a fetch is due (at most one every
+    ``interval`` s). A seq that goes back is a restarted source: it starts afresh."""
+
+    def __init__(
+        self,
+        interval: float = GAP_FETCH_INTERVAL,
+        clock: Callable[[], float] = time.monotonic,
+        stall: float = STALL,
+    ):
+        self.interval, self._clock, self.stall = interval, clock, stall
+        self._last: dict[str, int] = {}
+        self._fetched: float | None = None
+        self._heard: float | None = None  # when the last message came
+        self.gaps = 0  # gaps noticed
+        self.unfetched = 0  # gaps noticed too soon after a fetch
+
+    def missed(self, source: str, seq: int) -> bool:
+        now = self._clock()
+        heard, self._heard = self._heard, now
+        last = self._last.pop(source, None)  # re-inserted: the most recent last
+        self._last[source] = seq
+        if len(self._last) > MAX_SOURCES:  # many forged ids: forget the least recent
+            del self._last[next(iter(self._last))]
+        skipped = last is not None and seq > last + 1
+        if not skipped and (heard is None or now - heard <= self.stall):
+            return False
+        self.gaps += 1
+        if self._fetched is not None and now - self._fetched < self.interval:
+            self.unfetched += 1
+            return False
+        self._fetched = now
+        return True
