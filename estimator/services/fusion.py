@@ -55,6 +55,8 @@ ROLE = "fusion"
 _STOP = object()
 _LIVE_CHANGED = object()
 LEAVE_GRACE = 0.5  # s; a quarter of the 2 s a lost robot must be noticed in
+GAP_RETRIES = 4  # a gap's history asked again this many times while live sources are silent
+GAP_RETRY_S = 0.25  # s between those asks (a session reopens within milliseconds)
 
 
 class FusionService:
@@ -469,6 +471,20 @@ class FusionService:
         log.info("gap in %s: fetching the history after t=%g", source, after)
         try:
             answer = fetch_history(self.session, after, self.rejects, timeout=self.history_timeout)
+            for _ in range(GAP_RETRIES):
+                # A fusion that was stopped finds its session closed by the router and opened
+                # again as it wakes: a fetch in between hears no one. Ask again, briefly.
+                with self._live_lock:
+                    silent = [name for name in self._live if name not in answer.answered]
+                if not silent:
+                    break
+                log.info("gap fill: no history from %s yet; asking again", ", ".join(silent))
+                time.sleep(GAP_RETRY_S)
+                again = fetch_history(
+                    self.session, after, self.rejects, timeout=min(self.history_timeout, 2.0)
+                )
+                answer.messages += [(name, m) for name, m in again.messages if name in silent]
+                answer.answered |= again.answered & set(silent)
             with self._lock:
                 missing = [(s, m) for s, m in answer.messages if not self.assembler.knows(s, m.t)]
                 self._counts["gap_fills"] += 1

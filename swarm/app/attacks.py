@@ -13,8 +13,12 @@ their window by (swarm.app.soak_analysis). The soak calls them between its kills
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -47,6 +51,7 @@ class Target:
     observers: Mapping[str, tuple[float, float, float, float]]  # id -> field of view
     fusion_pid: Callable[[], int | None]  # the fusion process now running (None: none)
     rng: np.random.Generator
+    zenoh_args: tuple[str, ...] = ()  # a process of the attacker's own connects with these
 
 
 @dataclass(frozen=True)
@@ -101,19 +106,37 @@ def forged_step(target: Target, stop: threading.Event) -> dict[str, Any]:
     return {"step": FORGED_STEP}
 
 
-def garbage_flood(target: Target, stop: threading.Event) -> dict[str, Any]:
-    """16-byte garbage as fast as one client can send, for FLOOD_SECONDS, on a key of its
-    own (an observer id nobody runs)."""
-    publisher = target.session.declare_publisher(keys.observations_key(INTRUDER))
+def put_garbage(session: Any, seconds: float) -> int:
+    """16-byte garbage as fast as this client can send, for ``seconds``, on a key of its
+    own (an observer id nobody runs); the count sent."""
+    publisher = session.declare_publisher(keys.observations_key(INTRUDER))
     sent = 0
-    end = time.monotonic() + FLOOD_SECONDS
+    end = time.monotonic() + seconds
     try:
-        while time.monotonic() < end and not stop.is_set():
+        while time.monotonic() < end:
             for _ in range(1000):
                 publisher.put(GARBAGE)
             sent += 1000
     finally:
         publisher.undeclare()
+    return sent
+
+
+def garbage_flood(target: Target, stop: threading.Event) -> dict[str, Any]:
+    """put_garbage for FLOOD_SECONDS from a process of its own at the lowest priority: an
+    attacker on another machine takes none of this one's CPU, and in the soak's process it
+    would also hold the interpreter its monitor stamps receive times with."""
+    done = subprocess.run(
+        [sys.executable, "-m", "swarm.app.attacks", "garbage_flood", *target.zenoh_args],
+        capture_output=True,
+        text=True,
+        timeout=FLOOD_SECONDS + 60.0,
+        preexec_fn=lambda: os.nice(19),
+        check=False,
+    )
+    if done.returncode != 0:
+        raise RuntimeError(f"the flooding process failed: {done.stderr.strip()[-300:]}")
+    sent = int(json.loads(done.stdout.strip().splitlines()[-1])["messages"])
     return {"messages": sent, "rate_per_s": round(sent / FLOOD_SECONDS)}
 
 
@@ -211,3 +234,23 @@ def parse_attacks(text: str) -> tuple[str, ...]:
             f"{', '.join(ATTACKS)}"
         )
     return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m swarm.app.attacks garbage_flood ZENOH_FLAGS``: the flood of garbage_flood,
+    as a process of its own; prints its count as JSON."""
+    from swarm.wire.config import add_zenoh_arguments, zenoh_config
+    from swarm.wire.session import open_session
+
+    parser = argparse.ArgumentParser(prog="python -m swarm.app.attacks")
+    parser.add_argument("attack", choices=("garbage_flood",))
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(argv)
+    with open_session(zenoh_config(args)) as session:
+        sent = put_garbage(session, FLOOD_SECONDS)
+    sys.stdout.write(json.dumps({"messages": sent}) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

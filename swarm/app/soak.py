@@ -285,7 +285,7 @@ class Soak:
             self._wait_ready(order, stop)
             context = open_session(monitor_config(self.scenario))
             session = context.__enter__()
-            heard = Heard(session)
+            heard = Heard(session, self.sources)
             if self.attack_plan:  # the attacker is a client of its own
                 attack_context = open_session(monitor_config(self.scenario))
                 self._target = self._attack_target(attack_context.__enter__(), heard)
@@ -430,6 +430,7 @@ class Soak:
             observers={o.id: o.fov for o in self.scenario.observers},
             fusion_pid=fusion_pid,
             rng=self._attack_rng,
+            zenoh_args=("-e", self.scenario.router_endpoint, *self.scenario.zenoh_args),
         )
 
     def _attack_running(self) -> bool:

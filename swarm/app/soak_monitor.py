@@ -13,6 +13,7 @@ import queue
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterable
 from typing import Any
 
 import msgpack
@@ -30,7 +31,10 @@ class Heard:
     stall the session). It reads only the fields it needs (the schemas' validation is the
     services' job, and too slow to do here on every message)."""
 
-    def __init__(self, session: Any):
+    def __init__(self, session: Any, sources: Iterable[str] | None = None):
+        """``sources``: the sensors to follow, as ``<role>/<id>`` (default: every key of
+        every sensor role). Named, an attacker's flood on another key never reaches this
+        client: the router drops it, and the soak measures the swarm, not its own backlog."""
         self._lock = threading.Lock()
         self.truth: list[tuple[float, float]] = []  # (monotonic, world t)
         self.data: dict[str, list[tuple[float, float]]] = defaultdict(list)  # source -> ...
@@ -46,9 +50,22 @@ class Heard:
             for kind, key in (
                 ("truth", keys.WORLD_TRUTH_KEY),
                 ("sets", keys.FUSION_SETS_KEY),
-                *((r.name, r.source.channel.wildcard()) for r in roles.sources()),
+                *self._sensor_keys(sources),
             )
         ]
+
+    @staticmethod
+    def _sensor_keys(sources: Iterable[str] | None) -> list[tuple[str, str]]:
+        if sources is None:
+            return [(r.name, r.source.channel.wildcard()) for r in roles.sources()]
+        out = []
+        for name in sorted(sources):
+            role, sensor = name.split("/", 1)
+            source = roles.ROLES[role].source
+            assert source is not None, role
+            channel = source.channel
+            out.append((role, channel.key(id=sensor)))
+        return out
 
     def _callback(self, kind: str):
         put = self._queue.put
