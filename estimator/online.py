@@ -81,8 +81,9 @@ class OnlineCoherentSets(BaseEstimator):
         reproduces the exact solver.
     precision : "single" (default) or "double": the floating type of the Nystrom solver's
         per-snapshot n x m blocks. Single halves an update's main cost and moves the
-        dominant rho^2 by ~1e-5 on the paper's cases; the m x m algebra and the running
-        mean are double either way. The exact solver is always double.
+        dominant rho^2 by a few 1e-6 on the paper's double gyre (swarm bench estimator);
+        the m x m algebra and the running mean are double either way. The exact solver is
+        always double.
     n_init : k-means++ restarts per solve.
     random_state : seed (or Generator) for landmarks and k-means.
     blas_threads : BLAS threads during an update; None leaves the library's default. The

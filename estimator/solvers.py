@@ -158,8 +158,8 @@ class NystromSolver:
 
     ``precision`` is the floating type of the per-snapshot n x m work: the kernel block,
     the features and their two products with n terms (most of an update's time).
-    "single" halves that time and memory; measured on the paper's cases it moves the
-    dominant rho^2 by about 1e-5 and leaves the labels unchanged (docs/estimator.md). The
+    "single" halves that time and memory; on the paper's double gyre the dominant rho^2
+    stays within a few 1e-6 of double and the final labels agree (docs/estimator.md). The
     m x m algebra (landmark spectra, Cholesky, the eigenproblem), the reference's features
     and every running sum stay in double, so the errors do not accumulate over snapshots.
     "double" reproduces the exact solver to rounding when n_features >= n.
