@@ -13,6 +13,7 @@ bounded subsample whose best centres are then refined on all points.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -36,15 +37,64 @@ class Clustering:
     inertia: float
 
 
-def _centroids(points: np.ndarray, labels: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+class PointSet(Protocol):
+    """The points k-means runs on, seen only through sums over them: a local array
+    (``LocalPoints``) or points spread over several shards whose partial sums a reducer
+    adds up (estimator.sharding). One clustering code path serves both, so a sharded
+    fusion's sets are the single fuser's, not an approximation tuned to agree."""
+
+    @property
+    def n(self) -> int: ...
+
+    def rows(self, index: np.ndarray) -> np.ndarray:
+        """The points at these indices (in this order)."""
+        ...
+
+    def assign(self, centers: np.ndarray, against: np.ndarray | None = None) -> Assignment:
+        """Sums over the points labelled by their nearest of ``centers``; ``changed`` counts
+        the points whose nearest differs from their nearest of ``against``."""
+        ...
+
+    def previous_sums(self, n_sets: int) -> Assignment:
+        """Sums over the points labelled by the previous clustering."""
+        ...
+
+    def overlap(self, centers: np.ndarray, n_sets: int) -> np.ndarray:
+        """Counts [nearest of centers, previous label] (n_sets x n_sets)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """What Lloyd needs from one labelling: per-set coordinate sums and counts, the
+    inertia, and how many labels changed. Partial assignments of disjoint points add up."""
+
+    sums: np.ndarray
+    counts: np.ndarray
+    inertia: float = 0.0
+    changed: int = 0
+
+    def __add__(self, other: Assignment) -> Assignment:
+        return Assignment(
+            self.sums + other.sums,
+            self.counts + other.counts,
+            self.inertia + other.inertia,
+            self.changed + other.changed,
+        )
+
+
+def centres_of(assignment: Assignment, fallback: np.ndarray) -> np.ndarray:
     """Mean of each cluster; an empty cluster keeps its previous centre."""
-    k = fallback.shape[0]
+    centers = fallback.copy()
+    filled = assignment.counts > 0
+    centers[filled] = assignment.sums[filled] / assignment.counts[filled, None]
+    return centers
+
+
+def _sums(points: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     counts = np.bincount(labels, minlength=k)
     sums = np.stack([np.bincount(labels, weights=col, minlength=k) for col in points.T], axis=1)
-    centers = fallback.copy()
-    filled = counts > 0
-    centers[filled] = sums[filled] / counts[filled, None]
-    return centers
+    return sums, counts
 
 
 def _nearest(points: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,18 +116,81 @@ def _inertia(points: np.ndarray, centers: np.ndarray) -> float:
     return float(np.maximum(best + (points * points).sum(axis=1), 0.0).sum())
 
 
+class LocalPoints:
+    """A point set held in one array (optionally with the previous clustering's labels).
+    The last labelling is kept, so Lloyd's convergence test costs no second search."""
+
+    def __init__(self, points: np.ndarray, previous: np.ndarray | None = None):
+        self.points = points
+        self.previous = previous
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.points.shape[0])
+
+    def rows(self, index: np.ndarray) -> np.ndarray:
+        return self.points[index]
+
+    def nearest(self, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        last = self._last
+        if last is not None and np.array_equal(last[0], centers):
+            return last[1], last[2]
+        labels, best = _nearest(self.points, centers)
+        self._last = (centers.copy(), labels, best)
+        return labels, best
+
+    def assign(self, centers: np.ndarray, against: np.ndarray | None = None) -> Assignment:
+        changed = 0
+        if against is not None:
+            before, _ = self.nearest(against)
+            labels, best = self.nearest(centers)
+            changed = int(np.count_nonzero(labels != before))
+        else:
+            labels, best = self.nearest(centers)
+        sums, counts = _sums(self.points, labels, centers.shape[0])
+        inertia = float(np.maximum(best + (self.points * self.points).sum(axis=1), 0.0).sum())
+        return Assignment(sums, counts, inertia, changed)
+
+    def previous_sums(self, n_sets: int) -> Assignment:
+        if self.previous is None:
+            raise ValueError("no previous clustering")
+        return Assignment(*_sums(self.points, self.previous, n_sets))
+
+    def overlap(self, centers: np.ndarray, n_sets: int) -> np.ndarray:
+        if self.previous is None:
+            raise ValueError("no previous clustering")
+        labels, _ = self.nearest(centers)
+        counts = np.zeros((n_sets, n_sets), dtype=np.int64)
+        np.add.at(counts, (labels, self.previous), 1)
+        return counts
+
+
+@dataclass(frozen=True)
+class Centres:
+    """Lloyd's result on a point set: its centres (the labels are each point's nearest)."""
+
+    centers: np.ndarray
+    inertia: float
+
+
+def lloyd_on(points: PointSet, centers: np.ndarray, max_iter: int = 100) -> Centres:
+    """Lloyd's k-means iterations from the given centres until no label changes."""
+    assignment = points.assign(centers)
+    for _ in range(max_iter):
+        new_centers = centres_of(assignment, centers)
+        assignment = points.assign(new_centers, against=centers)
+        centers = new_centers
+        if assignment.changed == 0:
+            break
+    return Centres(centers, assignment.inertia)
+
+
 def lloyd(points: np.ndarray, centers: np.ndarray, max_iter: int = 100) -> Clustering:
     """Lloyd's k-means iterations from the given centres until no label changes."""
-    labels, best = _nearest(points, centers)
-    for _ in range(max_iter):
-        centers = _centroids(points, labels, centers)
-        new_labels, best = _nearest(points, centers)
-        converged = np.array_equal(new_labels, labels)
-        labels = new_labels
-        if converged:
-            break
-    inertia = float(np.maximum(best + (points * points).sum(axis=1), 0.0).sum())
-    return Clustering(labels, centers, inertia)
+    local = LocalPoints(points)
+    run = lloyd_on(local, centers, max_iter)
+    return Clustering(local.nearest(run.centers)[0], run.centers, run.inertia)
 
 
 def kmeans_plusplus(points: np.ndarray, n_sets: int, rng: np.random.Generator) -> np.ndarray:
@@ -107,7 +220,13 @@ def label_mapping(labels: np.ndarray, previous: np.ndarray, n_sets: int) -> np.n
     (one-to-one, maximising the total overlap)."""
     overlap = np.zeros((n_sets, n_sets), dtype=np.int64)
     np.add.at(overlap, (labels, previous), 1)
+    return mapping_of(overlap)
+
+
+def mapping_of(overlap: np.ndarray) -> np.ndarray:
+    """The one-to-one renumbering that maximises the total overlap [new set, previous set]."""
     rows, cols = linear_sum_assignment(overlap, maximize=True)
+    n_sets = overlap.shape[0]
     mapping = np.empty(n_sets, dtype=np.intp)
     mapping[rows] = cols
     return mapping
@@ -121,7 +240,33 @@ def cluster_eigenfunctions(
     previous: np.ndarray | None = None,
     n_init: int = 10,
 ) -> Clustering:
-    """k-means on eigenfunction values (n x k).
+    """k-means on eigenfunction values (n x k): ``cluster_points`` on a local array."""
+    points = LocalPoints(values, previous)
+    result = cluster_points(points, n_sets, rng, has_previous=previous is not None, n_init=n_init)
+    labels, _ = points.nearest(result.found)
+    return Clustering(result.mapping[labels], result.centers, result.inertia)
+
+
+@dataclass(frozen=True)
+class Result:
+    """A clustering of a point set: ``found`` the centres as k-means found them (each point
+    takes the nearest), ``mapping`` their set numbers (``centers[mapping] = found``)."""
+
+    found: np.ndarray
+    mapping: np.ndarray
+    centers: np.ndarray
+    inertia: float
+
+
+def cluster_points(
+    points: PointSet,
+    n_sets: int,
+    rng: np.random.Generator,
+    *,
+    has_previous: bool,
+    n_init: int = 10,
+) -> Result:
+    """k-means on a point set, set numbers matched to the previous clustering's.
 
     Without a previous clustering: the best of ``n_init`` greedy k-means++ runs on a
     subsample of at most ``RESTART_SAMPLE`` points, refined on every point.
@@ -132,25 +277,31 @@ def cluster_eigenfunctions(
     subsample by ``FRESH_MARGIN`` (a different optimum, not the sample's own rounding of
     the same one) is refined on every point and compared there (with many sets, k-means
     has near-equal optima that a subsample cannot tell apart: choosing on the subsample
-    made the sets flicker). Set numbers are then matched to ``previous``.
+    made the sets flicker). Set numbers are then matched to the previous ones.
     """
-    n = values.shape[0]
+    n = points.n
     subsampled = n > RESTART_SAMPLE
-    sample = values[rng.choice(n, RESTART_SAMPLE, replace=False)] if subsampled else values
-    restarts = n_init if previous is None else min(n_init, RESTARTS_WITH_PREVIOUS)
+    index = rng.choice(n, RESTART_SAMPLE, replace=False) if subsampled else np.arange(n)
+    sample = points.rows(index)
+    restarts = n_init if not has_previous else min(n_init, RESTARTS_WITH_PREVIOUS)
     starts = [kmeans_plusplus(sample, n_sets, rng) for _ in range(restarts)]
     fresh = min((lloyd(sample, start) for start in starts), key=lambda run: run.inertia)
-    if previous is None:
-        return lloyd(values, fresh.centers) if subsampled else fresh
-    best = lloyd(values, _centroids(values, previous, fresh.centers))
+    identity = np.arange(n_sets)
+    if not has_previous:
+        if not subsampled:
+            return Result(fresh.centers, identity, fresh.centers, fresh.inertia)
+        run = lloyd_on(points, fresh.centers)
+        return Result(run.centers, identity, run.centers, run.inertia)
+    best = lloyd_on(points, centres_of(points.previous_sums(n_sets), fresh.centers))
     # Refining the fresh run on every point costs a full Lloyd: only when it may win.
     margin = FRESH_MARGIN if subsampled else 0.0  # on every point, the better one wins
     if fresh.inertia < (1.0 - margin) * _inertia(sample, best.centers):
-        if subsampled:
-            fresh = lloyd(values, fresh.centers)
-        if fresh.inertia < best.inertia:
-            best = fresh
-    mapping = label_mapping(best.labels, previous, n_sets)
+        refined = (
+            lloyd_on(points, fresh.centers) if subsampled else Centres(fresh.centers, fresh.inertia)
+        )
+        if refined.inertia < best.inertia:
+            best = refined
+    mapping = mapping_of(points.overlap(best.centers, n_sets))
     centers = np.empty_like(best.centers)
     centers[mapping] = best.centers
-    return Clustering(mapping[best.labels], centers, best.inertia)
+    return Result(best.centers, mapping, centers, best.inertia)

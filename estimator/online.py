@@ -440,9 +440,21 @@ class OnlineCoherentSets(BaseEstimator):
 def _value_scale(values: np.ndarray) -> np.ndarray:
     """Per-eigenfunction factor giving unit mean square over the particles and a fixed sign
     (largest-magnitude value positive), so both solvers cluster the same numbers."""
-    rms = np.sqrt((values**2).mean(axis=0))
+    return value_scale_of(*value_moments(values), values.shape[0])
+
+
+def value_moments(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column: the sum of squares and the value of largest magnitude (the first such).
+    Those of disjoint particle sets combine: sums add, the larger magnitude wins."""
+    peak = values[np.abs(values).argmax(axis=0), np.arange(values.shape[1])]
+    return (values**2).sum(axis=0), peak
+
+
+def value_scale_of(sum_squares: np.ndarray, peak: np.ndarray, n: int) -> np.ndarray:
+    """``_value_scale`` from the particles' ``value_moments`` (n particles)."""
+    rms = np.sqrt(sum_squares / n)
     rms[rms == 0] = 1.0
-    sign = np.sign(values[np.abs(values).argmax(axis=0), np.arange(values.shape[1])])
+    sign = np.sign(peak)
     sign[sign == 0] = 1.0
     return sign / rms
 

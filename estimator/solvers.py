@@ -237,21 +237,36 @@ class NystromSolver:
         # only its lower triangle is filled, which is all the Cholesky factor reads.
         syrk = scipy.linalg.blas.dsyrk if self.dtype == np.float64 else scipy.linalg.blas.ssyrk
         gram_y = syrk(1.0, features_y, trans=1, lower=1).astype(np.float64, copy=False)
-        gram_y[np.diag_indices_from(gram_y)] += reg
-        # C A^-1 C^T through a Cholesky factor keeps the result symmetric to rounding.
-        half = scipy.linalg.solve_triangular(
-            scipy.linalg.cholesky(gram_y, lower=True), cross.T, lower=True
-        )
-        return half.T @ half
+        return term_of(cross, gram_y, reg)
 
     def solve(self, mean_term: np.ndarray, k: int) -> Eigenpairs:
-        r = mean_term.shape[0]
-        k = min(k, r)
-        eigenvalues, vectors = scipy.linalg.eigh(
-            mean_term, self.gram_features_x, subset_by_index=(r - k, r - 1)
-        )
-        eigenvalues, vectors = eigenvalues[::-1], vectors[:, ::-1]
+        eigenvalues, vectors = dominant_pencil(mean_term, self.gram_features_x, k)
         return Eigenpairs(eigenvalues, self.features_x @ vectors, vectors)
 
     def evaluate(self, points: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
         return (self.feature_map(points) - self.feature_mean) @ coefficients
+
+
+def term_of(cross: np.ndarray, gram_y: np.ndarray, reg: float) -> np.ndarray:
+    """A snapshot's term C A^-1 C^T from C = Phi_X^T Phi_Y and the lower triangle of
+    Phi_Y^T Phi_Y (A adds ``reg`` to its diagonal; ``gram_y`` is modified). These products
+    are sums over particles: a sharded fusion adds its shards' before calling this."""
+    gram_y[np.diag_indices_from(gram_y)] += reg
+    # C A^-1 C^T through a Cholesky factor keeps the result symmetric to rounding.
+    half = scipy.linalg.solve_triangular(
+        scipy.linalg.cholesky(gram_y, lower=True), cross.T, lower=True
+    )
+    result: np.ndarray = half.T @ half
+    return result
+
+
+def dominant_pencil(
+    mean_term: np.ndarray, gram_features_x: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The k largest eigenvalues (descending) and vectors of the pencil (S, A_X)."""
+    r = mean_term.shape[0]
+    k = min(k, r)
+    eigenvalues, vectors = scipy.linalg.eigh(
+        mean_term, gram_features_x, subset_by_index=(r - k, r - 1)
+    )
+    return eigenvalues[::-1], vectors[:, ::-1]
