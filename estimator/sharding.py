@@ -59,6 +59,14 @@ def split(ids: np.ndarray, reference: np.ndarray, n_shards: int, how: str = "id"
     raise ValueError(f"unknown split {how!r}; expected one of {', '.join(SPLITS)}")
 
 
+def landmark_order(seed: int, n: int) -> np.ndarray:
+    """The order landmarks are drawn in, as OnlineCoherentSets(random_state=seed) draws it
+    for n particles (its first spawned stream; k-means has the second)."""
+    rng_landmarks, _ = np.random.default_rng(seed).spawn(2)
+    order: np.ndarray = rng_landmarks.permutation(n)
+    return order
+
+
 # ---------------------------------------------------------------------- messages
 
 
@@ -366,15 +374,15 @@ class Reducer:
     def __init__(self, params: OnlineCoherentSets, n: int, n_dims: int):
         if params.solver != "nystrom":
             raise ValueError("a sharded fusion needs the nystrom solver")
-        if isinstance(params.random_state, np.random.Generator):
-            raise ValueError("a sharded fusion needs an int (or None) random_state")
+        if type(params.random_state) is not int:
+            raise ValueError("a sharded fusion needs an int random_state (shards draw alike)")
         self.params = params
         self.kernel, self.n_eigenvectors = params._check_params(n, n_dims)
         self.n = n
         self.dtype = PRECISIONS[params.precision]
         self.n_features = min(int(params.n_features), n)
-        rng_landmarks, self._rng = np.random.default_rng(params.random_state).spawn(2)
-        self.landmark_order = rng_landmarks.permutation(n)
+        self.landmark_order = landmark_order(params.random_state, n)
+        _, self._rng = np.random.default_rng(params.random_state).spawn(2)
         self.accumulator = RunningMean()
         self.n_snapshots = 0
         self._feature_mean: np.ndarray | None = None

@@ -85,8 +85,12 @@ class FusionService:
         budgets: SourceBudgets | None = None,
         query_budgets: SourceBudgets | None = None,
         stop: threading.Event | None = None,
+        public: bool = True,
     ):
         self.session = session
+        # False for a shard of a sharded fusion (estimator.services.shards): it neither
+        # publishes sets nor answers the sets query; its reducer does.
+        self.public = public
         self.fuser = fuser
         self.assembler = assembler
         self.process_id = keys.validate_id(process_id, "fusion id")
@@ -168,7 +172,10 @@ class FusionService:
 
     def start(self) -> None:
         session = self.session
-        self._publisher = session.declare_publisher(keys.FUSION_SETS_KEY, encoding=schemas.ENCODING)
+        if self.public:
+            self._publisher = session.declare_publisher(
+                keys.FUSION_SETS_KEY, encoding=schemas.ENCODING
+            )
         assembler = threading.Thread(target=self._assemble_loop, name="fusion assembler")
         estimator = threading.Thread(target=self._estimate_loop, name="fusion estimator")
         self._threads = [assembler, estimator]
@@ -180,11 +187,12 @@ class FusionService:
         else:
             with self._heard_cond:
                 self._heard = set()
-        self._queries = QueryWorker(
-            session, keys.FUSION_QUERY_KEY, self._answer, max_waiting=256,
-            busy=b"fusion busy: too many queries waiting", name="fusion queries",
-            admit=self._admit_query, nice=QUERY_NICE,
-        )  # fmt: skip
+        if self.public:
+            self._queries = QueryWorker(
+                session, keys.FUSION_QUERY_KEY, self._answer, max_waiting=256,
+                busy=b"fusion busy: too many queries waiting", name="fusion queries",
+                admit=self._admit_query, nice=QUERY_NICE,
+            )  # fmt: skip
         self._watcher = PresenceWatcher(session, on_join=self._on_join, on_leave=self._on_leave)
         for name, source in self._sources.items():
             assert source is not None
@@ -539,8 +547,7 @@ class FusionService:
                 int((snapshot.ids >= GLIDER_ID_BASE).sum()),
                 ", ".join(snapshot.source_stamps),
             )
-        else:
-            assert sets is not None
+        elif sets is not None:  # a shard's fuser hands its snapshots on, publishing none
             self._publisher.put(sets.to_bytes())
             with self._lock:
                 self._counts["updates_published"] += 1

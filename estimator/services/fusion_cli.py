@@ -16,23 +16,38 @@ from estimator.assembly import REFERENCE_PATIENCE, SnapshotAssembler
 from estimator.checkpoint import CheckpointError, FusionCheckpoint, check_compatible
 from estimator.checkpoint import load as load_checkpoint
 from estimator.checks import positive_int, positive_number
-from estimator.fuser import Fuser
+from estimator.fuser import Fuser, summarise_ms
 from estimator.kernels import KERNELS
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
 from estimator.services.fusion import FusionService
 from estimator.services.limits import add_limit_arguments, limits_from_args
-from estimator.solvers import SOLVERS
-from swarm.wire import keys
+from estimator.services.shards import (
+    ReducerLoop,
+    RemoteShard,
+    ShardError,
+    ShardFuser,
+    ShardHost,
+    parse_shard,
+    serve_shard_queries,
+    shard_id,
+    shard_key,
+    zenoh_caller,
+)
+from estimator.solvers import PRECISIONS, SOLVERS
+from swarm.wire import keys, schemas
 from swarm.wire.budgets import SourceBudgets
 from swarm.wire.config import ConfigError, add_zenoh_arguments, zenoh_config
 from swarm.wire.jsonio import write_json
+from swarm.wire.presence import declare_presence
+from swarm.wire.rejects import LogThrottle
 from swarm.wire.session import (
     SessionError,
     StatusLogger,
     StopSignal,
     open_session,
     run_until_signal,
+    undeclare,
 )
 
 log = logging.getLogger(__name__)
@@ -59,6 +74,7 @@ def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
         period=period,
         solver=args.solver,
         n_features=n_features,
+        precision=args.precision,
         random_state=args.seed,
     )
 
@@ -95,7 +111,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     est.add_argument(
         "--period-x", type=float, metavar="P", help="the domain wraps in x with period P"
     )
+    est.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="single",
+        help="floating type of the Nystrom solver's n x m blocks (default: single)",
+    )
     est.add_argument("--seed", type=int, default=0, help="landmarks and k-means seed")
+    sh = parser.add_argument_group("sharding (docs/sharding.md)")
+    sh.add_argument(
+        "--shard",
+        metavar="I/N",
+        help="run as shard I of N: fuse only the particles whose id modulo N is I and "
+        "answer the reducer (--reduce N) on fleet/fusion/<id>-shard-I-of-N/shard; "
+        "publishes no sets",
+    )
+    sh.add_argument(
+        "--reduce",
+        type=int,
+        metavar="N",
+        help="run as the reducer of N shards (--shard I/N, the same --id and estimator "
+        "flags): add their sums, solve, publish the sets",
+    )
+    sh.add_argument(
+        "--poll",
+        type=float,
+        default=0.02,
+        metavar="SECONDS",
+        help="the reducer asks its shards for new snapshots this often (default: 0.02)",
+    )
     asm = parser.add_argument_group("assembly")
     asm.add_argument(
         "--window",
@@ -171,6 +215,18 @@ def check_args(args: argparse.Namespace) -> None:
             "the estimator needs as many particles as sets"
         )
     positive_number("--status-every", args.status_every)
+    if args.shard is not None and args.reduce is not None:
+        raise ValueError("--shard and --reduce exclude each other")
+    if args.shard is not None or args.reduce is not None:
+        if args.solver != "nystrom":
+            raise ValueError("a sharded fusion needs --solver nystrom")
+        if args.checkpoint is not None:
+            raise ValueError("--checkpoint is not supported with --shard or --reduce")
+    if args.shard is not None:
+        parse_shard(args.shard)
+    if args.reduce is not None and args.reduce < 1:
+        raise ValueError(f"--reduce must be >= 1, got {args.reduce}")
+    positive_number("--poll", args.poll)
     positive_int("--checkpoint-every", args.checkpoint_every)
     if not (math.isfinite(args.history_wait) and args.history_wait >= 0):
         raise ValueError(f"--history-wait must be a number >= 0, got {args.history_wait}")
@@ -217,6 +273,12 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, ConfigError) as exc:  # KeyExprError is a ValueError: usage errors
         log.error("%s", exc)
         return 2
+    if args.reduce is not None:
+        try:
+            return serve_reducer(args, conf)
+        except SessionError as exc:
+            log.error("%s", exc)
+            return 1
     resume = None
     if args.checkpoint is not None and args.checkpoint.exists():
         try:
@@ -262,6 +324,13 @@ def serve(
         reference_patience=args.reference_patience,
     )
     fuser = Fuser(estimator)
+    host: ShardHost | None = None
+    process_id = args.id
+    if args.shard is not None:
+        shard, n_shards = parse_shard(args.shard)
+        host = ShardHost(estimator, shard, n_shards)
+        fuser = ShardFuser(estimator, host)
+        process_id = shard_id(args.id, shard, n_shards)
     ok = True
     with StopSignal() as stop, open_session(conf) as session:
         writer = None
@@ -271,7 +340,8 @@ def serve(
             session,
             fuser,
             assembler,
-            process_id=args.id,
+            process_id=process_id,
+            public=host is None,
             checkpoints=writer,
             history_wait=args.history_wait,
             budgets=budgets[0],
@@ -280,17 +350,22 @@ def serve(
         )
         if resume is not None:
             service.resume_from(*resume)
+        calls = None
         try:
             service.start()
+            if host is not None:
+                calls = serve_shard_queries(session, shard_key(process_id), host, service.rejects)
             log.info(
                 "fusion ready (id %s, %d sets, window %d, min observed %d)",
-                args.id,
+                process_id,
                 args.n_sets,
                 args.window,
                 args.min_observed,
             )
             run_until_signal(StatusLogger(service, log), period=args.status_every, stop=stop)
         finally:
+            if calls is not None:
+                calls.close()
             service.close()
             stats = service.stats()
             log.info("%s", service.status_line())
@@ -303,3 +378,67 @@ def serve(
     if writer is not None and writer.final_failed:
         ok = False  # the state at exit is lost: the error says why
     return (0 if ok else 1), service.checkpoint_problem
+
+
+def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
+    """The reducer of ``--reduce N`` shards until a signal: poll them, fuse, publish."""
+    params = make_estimator(args)
+    n_shards = int(args.reduce)
+    counter = {"bytes_sent": 0, "bytes_received": 0, "answers_refused": 0}
+    errors = LogThrottle(args.status_every, burst=5)
+    published = 0
+    with StopSignal() as stop, open_session(conf) as session:
+        remotes = [
+            RemoteShard(
+                i,
+                zenoh_caller(session, shard_key(shard_id(args.id, i, n_shards)), counter),
+                int(params.n_sets),
+            )
+            for i in range(n_shards)
+        ]
+        loop = ReducerLoop(params, remotes)
+        publisher = session.declare_publisher(keys.FUSION_SETS_KEY, encoding=schemas.ENCODING)
+        token = declare_presence(session, "fusion", args.id)
+        log.info("fusion ready (id %s, reducer of %d shards, %d sets)", args.id, n_shards,
+                 args.n_sets)  # fmt: skip
+        last_status = time.monotonic()
+        try:
+            while not stop.event.is_set():
+                try:
+                    sets = loop.poll()
+                except ShardError as exc:
+                    loop.counts["shard_errors"] += 1
+                    if errors.allow("shard") is not None:
+                        log.warning("shard call failed: %s", exc)
+                    sets = None
+                if sets is not None:
+                    publisher.put(sets.to_bytes())
+                    published += 1
+                    log.info("published sets t=%g step=%d n_observed=%d eigenvalue=%.12g",
+                             sets.t, sets.step, sets.n_observed, sets.eigenvalues[0])  # fmt: skip
+                    continue
+                if time.monotonic() - last_status > args.status_every:
+                    last_status = time.monotonic()
+                    log.info("status: updates=%d waiting: %s", published, loop.waiting or "-")
+                stop.event.wait(args.poll)
+        finally:
+            undeclare(token, publisher)
+    stats = {
+        **loop.counts,
+        **counter,
+        "updates_published": published,
+        "update_ms": summarise_ms(loop.update_ms),
+        "bytes_per_update": (
+            round((counter["bytes_sent"] + counter["bytes_received"]) / published)
+            if published
+            else None
+        ),
+    }
+    log.info("reducer stopped: %s", stats)
+    if args.out is not None:
+        try:
+            write_json(args.out, stats, sort_keys=True)
+        except OSError as exc:
+            log.error("cannot write --out %s: %s", args.out, exc)
+            return 1
+    return 0

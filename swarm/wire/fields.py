@@ -26,6 +26,7 @@ from swarm.wire import keys
 INT64_MAX = 2**63 - 1
 F8 = np.dtype("<f8")
 I8 = np.dtype("<i8")
+I2 = np.dtype("<i2")
 
 Cap = Callable[[], int]
 """A size cap, read when it is checked."""
@@ -395,6 +396,31 @@ class Packed(Array):
         arr = unpack_array(name, raw, self.dtype, 1 + len(self.tail), self.cap())
         _check_tail(name, arr, self.tail)
         return self._checked(name, arr)
+
+
+class PackedMatrix(Array):
+    """An internal (rows, columns) array of any two sizes up to the cap each, packed: the
+    m x m partial sums of a sharded fusion, whose sizes the receiver checks against its
+    own (swarm/wire/schemas.py)."""
+
+    def __init__(self, dtype: np.dtype, *, cap: Cap, checks: Sequence[ArrayCheck] = ()):
+        super().__init__(dtype, (), cap=cap, checks=checks)
+
+    def check(self, name: str, value: Any) -> np.ndarray:
+        arr = np.asarray(value)
+        if arr.ndim != 2:
+            raise SchemaError(name, f"expected a 2-D array, got shape {arr.shape}")
+        cap = self.cap()
+        if max(arr.shape) > cap:
+            raise SchemaError(name, f"shape {arr.shape} exceeds cap {cap}")
+        flat = as_array(name, arr.reshape(-1), self.dtype, (), arr.size)
+        return self._checked(name, flat.reshape(arr.shape))
+
+    def encode(self, value: np.ndarray) -> dict[str, Any]:
+        return pack_array(value)
+
+    def decode(self, name: str, raw: Any) -> np.ndarray:
+        return self._checked(name, unpack_array(name, raw, self.dtype, 2, self.cap()))
 
 
 class PlainList(Array):

@@ -25,6 +25,7 @@ import numpy as np
 
 from swarm.wire.fields import (
     F8,
+    I2,
     I8,
     Cap,
     Float,
@@ -35,6 +36,7 @@ from swarm.wire.fields import (
     OneOf,
     OrNone,
     Packed,
+    PackedMatrix,
     PlainList,
     PlainPoints,
     Record,
@@ -509,6 +511,135 @@ class CrowdRegions(Message):
     regions: tuple[CrowdRegion, ...] = wire(Records(CrowdRegion))
 
 
+# --------------------------------------------------------------------------------------
+# A sharded fusion's internal calls (estimator/sharding.py, docs/sharding.md): the reducer
+# asks each shard on ``fleet/fusion/<shard id>/shard`` (a zenoh get) and the shard answers.
+
+SHARD_OPS = (
+    "status",
+    "candidates",
+    "reference_sums",
+    "centre",
+    "snapshot_sums",
+    "moments",
+    "scale",
+    "rows",
+    "assign",
+    "previous_sums",
+    "overlap",
+    "commit",
+)
+SHARD_STATUSES = ("ok", "not_ready", "missing", "refused")
+MAX_SHARD_SIDE = 4096
+"""Cap on a side of a shard's matrices (landmarks, features, sets)."""
+MAX_SHARD_TIMES = 1024
+_SIDE = lambda: MAX_SHARD_SIDE  # noqa: E731
+_MATRIX = OrNone(PackedMatrix(F8, cap=_SIDE, checks=(finite,)), omit=True)
+_VECTOR = OrNone(Packed(F8, cap=_SIDE, checks=(finite,)), omit=True)
+_INDEX = OrNone(Packed(I8, cap=lambda: MAX_PARTICLES), omit=True)
+
+_CALL_NEEDS = {
+    "candidates": (),
+    "reference_sums": ("landmarks", "projection"),
+    "centre": ("mean",),
+    "snapshot_sums": ("landmarks", "projection"),
+    "moments": ("coefficients",),
+    "scale": ("scale",),
+    "rows": ("index",),
+    "assign": ("centers",),
+    "previous_sums": (),
+    "overlap": ("centers",),
+    "commit": ("centers", "mapping"),
+    "status": (),
+}
+
+
+def _call_complete(call: ShardCall, where: str) -> None:
+    for name in _CALL_NEEDS[call.op]:
+        if getattr(call, name) is None:
+            raise SchemaError(f"{where}.{name}", f"missing: op {call.op!r} needs it")
+
+
+def _set_labels(name: str, arr: np.ndarray) -> None:
+    if arr.size and (arr.min() < 0 or arr.max() >= MAX_SETS):
+        raise SchemaError(name, f"labels must be in [0, {MAX_SETS})")
+
+
+@dataclass(frozen=True, eq=False)
+class ShardCall(Message):
+    """The reducer's call to one shard: ``op`` (one of SHARD_OPS) on the snapshot of world
+    time ``t`` in the tracking that began with the reference at ``reference_t``, with the
+    arrays that op needs (RULES say which)."""
+
+    KIND: ClassVar[str] = "shard_call"
+    RULES: ClassVar[tuple[Rule, ...]] = (_call_complete,)
+
+    op: str = wire(OneOf(SHARD_OPS))
+    t: float = wire(_TIME)
+    reference_t: float = wire(_TIME)
+    n_sets: int = wire(_N_SETS)
+    landmarks: np.ndarray | None = wire(_MATRIX, default=None)  # (m, d)
+    projection: np.ndarray | None = wire(_MATRIX, default=None)  # (m, r)
+    mean: np.ndarray | None = wire(_VECTOR, default=None)  # (r,)
+    coefficients: np.ndarray | None = wire(_MATRIX, default=None)  # (r, k)
+    scale: np.ndarray | None = wire(_VECTOR, default=None)  # (k,)
+    centers: np.ndarray | None = wire(_MATRIX, default=None)  # (n_sets, k)
+    against: np.ndarray | None = wire(_MATRIX, default=None)  # (n_sets, k)
+    index: np.ndarray | None = wire(_INDEX, default=None)  # (s,) particle rows
+    mapping: np.ndarray | None = wire(_INDEX, default=None)  # (n_sets,)
+
+
+@dataclass(frozen=True, eq=False)
+class ShardAnswer(Message):
+    """One shard's answer to a ShardCall: ``status`` "ok" with the op's arrays, or why
+    not ("not_ready": no such snapshot yet, "missing": it never had it, "refused": the
+    call does not fit, ``detail`` says how). ``status`` calls answer with the shard's
+    reference time, ``n`` (particles tracked), ``times`` (snapshots held, ascending) and
+    ``params`` (the estimator's parameters as JSON, which the reducer's must equal). The
+    reducer checks every array's shape against its own sizes (estimator.services.reducer)."""
+
+    KIND: ClassVar[str] = "shard_answer"
+
+    op: str = wire(OneOf(SHARD_OPS))
+    status: str = wire(OneOf(SHARD_STATUSES))
+    shard: int = wire(Int(maximum=MAX_SOURCES))
+    t: float = wire(_TIME)
+    detail: str = wire(Text(_MAX_STR), default="")
+    reference_t: float | None = wire(OrNone(_TIME, omit=True), default=None)
+    n: int = wire(Int(maximum=MAX_PARTICLES), default=0)
+    count: int = wire(Int(maximum=MAX_PARTICLES), default=0)
+    params: str = wire(Text(_MAX_STR), default="")
+    times: np.ndarray | None = wire(
+        OrNone(Packed(F8, cap=lambda: MAX_SHARD_TIMES, checks=(finite,)), omit=True),
+        default=None,
+    )
+    ranks: np.ndarray | None = wire(_INDEX, default=None)
+    positions: np.ndarray | None = wire(_MATRIX, default=None)
+    total: np.ndarray | None = wire(_VECTOR, default=None)
+    gram: np.ndarray | None = wire(_MATRIX, default=None)
+    cross: np.ndarray | None = wire(_MATRIX, default=None)
+    sum_x: np.ndarray | None = wire(_VECTOR, default=None)
+    sum_y: np.ndarray | None = wire(_VECTOR, default=None)
+    sum_squares: np.ndarray | None = wire(_VECTOR, default=None)
+    peak: np.ndarray | None = wire(_VECTOR, default=None)
+    peak_index: np.ndarray | None = wire(_INDEX, default=None)
+    where: np.ndarray | None = wire(_INDEX, default=None)
+    values: np.ndarray | None = wire(_MATRIX, default=None)
+    sums: np.ndarray | None = wire(_MATRIX, default=None)
+    counts: np.ndarray | None = wire(_INDEX, default=None)
+    inertia: float = wire(Float(), default=0.0)
+    changed: int = wire(Int(maximum=MAX_PARTICLES), default=0)
+    overlap: np.ndarray | None = wire(
+        OrNone(PackedMatrix(I8, cap=lambda: MAX_SETS), omit=True), default=None
+    )
+    index: np.ndarray | None = wire(_INDEX, default=None)  # the shard's particle rows
+    ids: np.ndarray | None = wire(_INDEX, default=None)  # their ids
+    labels: np.ndarray | None = wire(
+        OrNone(Packed(I2, cap=lambda: MAX_PARTICLES, checks=(_set_labels,)), omit=True),
+        default=None,
+    )
+
+
 MESSAGES: Mapping[str, type[Message]] = MappingProxyType(
     {
         cls.KIND: cls
@@ -521,6 +652,8 @@ MESSAGES: Mapping[str, type[Message]] = MappingProxyType(
             SetsReply,
             MissionStatus,
             CrowdRegions,
+            ShardCall,
+            ShardAnswer,
         )
     }
 )

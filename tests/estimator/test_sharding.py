@@ -137,7 +137,9 @@ def test_refusals():
         Reducer(OnlineCoherentSets(solver="exact"), 10, 2)
     with pytest.raises(ValueError, match="unknown split"):
         split(np.arange(4), np.zeros((4, 2)), 2, "colour")
-    reducer = Reducer(OnlineCoherentSets(n_sets=2, n_features=4), 10, 2)
+    with pytest.raises(ValueError, match="int random_state"):
+        Reducer(OnlineCoherentSets(n_sets=2, n_features=4), 10, 2)
+    reducer = Reducer(OnlineCoherentSets(n_sets=2, n_features=4, random_state=0), 10, 2)
     with pytest.raises(ValueError, match="ascending"):
         reducer.shard(np.array([3, 1]))
     shard = reducer.shard(np.arange(5))

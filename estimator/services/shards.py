@@ -1,0 +1,501 @@
+"""A sharded fusion over zenoh: shards that own particles, a reducer that solves for them.
+
+A shard (`swarm fusion --shard I/N`) is the fusion service (estimator.services.fusion,
+public=False) whose fuser hands each snapshot to a ``ShardHost`` instead of an estimator:
+it assembles every source's messages as the single fuser does, keeps the particles whose
+id modulo N is I, and answers its reducer's calls (ShardCall -> ShardAnswer) on
+``fleet/fusion/<id>/shard``. The reducer (`swarm fusion --reduce N`) polls every shard,
+runs estimator.sharding's Reducer over ``RemoteShard`` proxies for each snapshot time all
+of them hold, and publishes the same CoherentSets on ``fleet/fusion/sets`` as the single
+fuser (without ``positions``). docs/sharding.md.
+
+``ShardHost``, ``RemoteShard`` and ``ReducerLoop`` are zenoh-free (a call is a function
+from ShardCall to ShardAnswer); ``serve_shard_queries`` and ``zenoh_caller`` are the
+zenoh edges.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from estimator.assembly import Snapshot
+from estimator.clustering import Assignment
+from estimator.fuser import Fuser
+from estimator.online import OnlineCoherentSets, plain_params
+from estimator.sharding import (
+    Candidates,
+    Landmarks,
+    Moments,
+    Reducer,
+    ReferenceSums,
+    Rows,
+    Shard,
+    SnapshotSums,
+    landmark_order,
+)
+from swarm.wire import keys, schemas
+from swarm.wire.queries import QueryWorker
+from swarm.wire.rejects import RejectCounter
+from swarm.wire.schemas import CoherentSets, SchemaError, ShardAnswer, ShardCall
+
+log = logging.getLogger(__name__)
+
+KEEP = 256  # snapshots a shard holds for its reducer at most (older ones are dropped)
+CALL_TIMEOUT = 10.0  # s a reducer waits for one shard's answer
+
+
+def shard_key(shard_id: str) -> str:
+    """Where shard ``shard_id`` answers its reducer: fleet/fusion/<id>/shard."""
+    return f"{keys.ROOT}/fusion/{keys.validate_id(shard_id, 'shard id')}/shard"
+
+
+def shard_id(base: str, shard: int, n_shards: int) -> str:
+    """The presence id of shard I of N of the fusion ``base``: <base>-shard-I-of-N."""
+    return f"{base}-shard-{shard}-of-{n_shards}"
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` -> (I, N) with 0 <= I < N; ValueError naming the flag otherwise."""
+    head, sep, tail = text.partition("/")
+    try:
+        shard, n_shards = int(head), int(tail)
+    except ValueError:
+        shard = n_shards = -1
+    if not sep or n_shards < 1 or not 0 <= shard < n_shards:
+        raise ValueError(f"--shard must be I/N with 0 <= I < N, got {text!r}")
+    return shard, n_shards
+
+
+def params_text(params: OnlineCoherentSets) -> str:
+    """The estimator's parameters as JSON: a shard's and its reducer's must be equal."""
+    return json.dumps(plain_params(params.get_params()), sort_keys=True)
+
+
+class ShardError(RuntimeError):
+    """A shard's answer that the reducer cannot use (it did not answer, or not as asked)."""
+
+
+# ---------------------------------------------------------------------- shard side
+
+
+class ShardHost:
+    """The shard's side, without zenoh: holds the snapshots the fusion service assembled
+    (its own particles' rows are taken when the reducer asks for a time) and answers the
+    reducer's calls with an estimator.sharding.Shard."""
+
+    def __init__(self, params: OnlineCoherentSets, shard: int, n_shards: int, *, keep: int = KEEP):
+        self.params = params
+        self.shard, self.n_shards, self.keep = shard, n_shards, keep
+        self.params_json = params_text(params)
+        self._lock = threading.Lock()
+        self._reference: Snapshot | None = None
+        self._held: OrderedDict[float, Snapshot] = OrderedDict()
+        self._index = np.zeros(0, dtype=np.int64)
+        self._worker: Shard | None = None
+        self._current: float | None = None
+        self.dropped = 0  # snapshots pushed out of ``keep``
+        self.answered = 0
+
+    def offer(self, snapshot: Snapshot) -> None:
+        """A snapshot the service assembled (a reference starts a new tracking)."""
+        with self._lock:
+            if snapshot.reference:
+                self._reference, self._held = snapshot, OrderedDict()
+                self._index = np.flatnonzero(snapshot.ids % self.n_shards == self.shard)
+                self._worker, self._current = None, None
+                return
+            self._held[snapshot.t] = snapshot
+            while len(self._held) > self.keep:
+                self._held.popitem(last=False)
+                self.dropped += 1
+
+    def answer(self, call: ShardCall) -> ShardAnswer:
+        with self._lock:
+            try:
+                answer = self._answer(call)
+            except ValueError as exc:
+                answer = self._reply(call, "refused", detail=str(exc)[:1000])
+            self.answered += 1
+            return answer
+
+    def _reply(self, call: ShardCall, status: str = "ok", **fields: Any) -> ShardAnswer:
+        return ShardAnswer(op=call.op, status=status, shard=self.shard, t=call.t, **fields)
+
+    def _answer(self, call: ShardCall) -> ShardAnswer:
+        reference = self._reference
+        if reference is None:
+            return self._reply(call, "not_ready", detail="no reference yet")
+        if call.op == "status":
+            times = np.array([t for t in self._held if t > call.t][: schemas.MAX_SHARD_TIMES])
+            return self._reply(
+                call,
+                reference_t=reference.t,
+                n=int(reference.ids.size),
+                times=times,
+                params=self.params_json,
+            )
+        if call.reference_t != reference.t:
+            raise ValueError(f"this shard's reference is t={reference.t:g}")
+        if call.op == "candidates":
+            return self._candidates(call, reference)
+        worker = self._worker
+        if worker is None or self._current != call.t:
+            raise ValueError(f"t={call.t:g} is not the snapshot this shard is at")
+        return self._reply(call, **_serve(worker, call, self._index, reference.ids))
+
+    def _candidates(self, call: ShardCall, reference: Snapshot) -> ShardAnswer:
+        if call.t == reference.t:
+            n = reference.ids.size
+            kernel, _ = self.params._check_params(n, reference.positions.shape[1])
+            self._worker = Shard(
+                self._index,
+                kernel,
+                landmark_order(self.params.random_state, n),
+                n_features=min(int(self.params.n_features), n),
+                precision=self.params.precision,
+            )
+            snapshot = reference
+        else:
+            if call.t not in self._held:
+                later = any(t > call.t for t in self._held)
+                gone = later or (self._current is not None and call.t < self._current)
+                return self._reply(call, "missing" if gone else "not_ready")
+            snapshot = self._held[call.t]
+            for t in [t for t in self._held if t <= call.t]:
+                del self._held[t]
+        if self._worker is None:
+            raise ValueError("this shard has not started from its reference")
+        self._worker.observe(snapshot.positions[self._index])
+        self._current = call.t
+        found = self._worker.candidates()
+        return self._reply(
+            call, ranks=found.ranks, positions=found.positions, count=found.n_observed
+        )
+
+
+def _serve(worker: Shard, call: ShardCall, index: np.ndarray, ids: np.ndarray) -> dict:
+    """Run ``call`` on the shard: the answer's fields."""
+    op = call.op
+    if op in ("reference_sums", "snapshot_sums"):
+        assert call.landmarks is not None and call.projection is not None
+        landmarks = Landmarks(call.landmarks, call.projection)
+        if op == "reference_sums":
+            sums = worker.reference_sums(landmarks)
+            return {
+                "count": sums.count, "total": sums.total, "gram": sums.gram,
+                "index": index, "ids": ids[index],
+            }  # fmt: skip
+        snap = worker.snapshot_sums(landmarks)
+        return {
+            "count": snap.count, "cross": snap.cross, "gram": snap.gram,
+            "sum_x": snap.sum_x, "sum_y": snap.sum_y,
+        }  # fmt: skip
+    if op == "centre":
+        assert call.mean is not None
+        worker.centre(call.mean)
+        return {}
+    if op == "moments":
+        assert call.coefficients is not None
+        m = worker.moments(call.coefficients)
+        return {
+            "count": m.count, "sum_squares": m.sum_squares, "peak": m.peak,
+            "peak_index": m.peak_index,
+        }  # fmt: skip
+    if op == "scale":
+        assert call.scale is not None
+        worker.scale(call.scale)
+        return {}
+    if op == "rows":
+        assert call.index is not None
+        rows = worker.rows(call.index)
+        return {"where": rows.where, "values": rows.values}
+    if op in ("assign", "previous_sums"):
+        if op == "assign":
+            assert call.centers is not None
+            a = worker.assign(call.centers, call.against)
+        else:
+            a = worker.previous_sums(call.n_sets)
+        return {"sums": a.sums, "counts": a.counts, "inertia": a.inertia, "changed": a.changed}
+    if op == "overlap":
+        assert call.centers is not None
+        return {"overlap": worker.overlap(call.centers, call.n_sets)}
+    assert op == "commit" and call.centers is not None and call.mapping is not None
+    return {"labels": worker.commit(call.centers, call.mapping)}
+
+
+class ShardFuser(Fuser):
+    """The fusion service's fuser in a shard: every snapshot goes to the ShardHost, no
+    sets come back (the reducer publishes them)."""
+
+    def __init__(self, estimator: OnlineCoherentSets, host: ShardHost):
+        super().__init__(estimator)
+        self.host = host
+
+    def fuse(self, snapshot: Snapshot, stamp: Callable[[], float] = time.time) -> None:
+        self.host.offer(snapshot)
+        self.fused += 1
+        return None
+
+
+def serve_shard_queries(session: Any, key: str, host: ShardHost, rejects: RejectCounter) -> Any:
+    """The shard's queryable on ``key``: each ShardCall answered by ``host``."""
+
+    def answer(query: Any) -> None:
+        payload = query.payload
+        try:
+            call = ShardCall.from_bytes(b"" if payload is None else payload.to_bytes())
+        except SchemaError as exc:
+            rejects("bad shard call", str(exc))
+            query.reply_err(str(exc)[:1000].encode())
+            return
+        query.reply(key, host.answer(call).to_bytes(), encoding=schemas.ENCODING)
+
+    return QueryWorker(session, key, answer, max_waiting=64, name="shard calls")
+
+
+# ---------------------------------------------------------------------- reducer side
+
+
+Caller = Callable[[ShardCall], ShardAnswer]
+
+
+def zenoh_caller(
+    session: Any, key: str, counter: dict[str, int], timeout: float = CALL_TIMEOUT
+) -> Caller:
+    """A call over zenoh to the shard at ``key``; ``counter`` adds the bytes both ways and
+    the answers refused."""
+
+    def call(request: ShardCall) -> ShardAnswer:
+        data = request.to_bytes()
+        counter["bytes_sent"] += len(data)
+        for reply in session.get(key, payload=data, timeout=timeout):
+            if reply.ok is None:
+                text = bytes(reply.err.payload.to_bytes()).decode("utf-8", "replace")
+                raise ShardError(f"{key}: {text[:300]}")
+            raw = reply.ok.payload.to_bytes()
+            counter["bytes_received"] += len(raw)
+            try:
+                return ShardAnswer.from_bytes(raw)
+            except SchemaError as exc:
+                counter["answers_refused"] += 1
+                raise ShardError(f"{key}: {exc}") from None
+        raise ShardError(f"{key}: no answer within {timeout:g} s")
+
+    return call
+
+
+def _shape(name: str, arr: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    if arr is None or arr.shape != shape:
+        got = None if arr is None else arr.shape
+        raise ShardError(f"{name} has shape {got}, expected {shape}")
+    return arr
+
+
+class RemoteShard:
+    """A shard as the Reducer sees it (estimator.sharding.ShardLike), through a Caller;
+    every answer's sizes are checked against what was asked (ShardError otherwise)."""
+
+    def __init__(self, number: int, call: Caller, n_sets: int, n_dims: int = 2):
+        self.number, self._call, self.n_sets, self.n_dims = number, call, n_sets, n_dims
+        self.t = 0.0
+        self.reference_t = 0.0
+        self.n = 0
+        self.size = 0  # particles this shard owns
+        self.index = np.zeros(0, dtype=np.int64)
+        self.ids = np.zeros(0, dtype=np.int64)
+        self._k = 0
+
+    def ask(self, op: str, **arrays: Any) -> ShardAnswer:
+        call = ShardCall(
+            op=op, t=self.t, reference_t=self.reference_t, n_sets=self.n_sets, **arrays
+        )
+        answer = self._call(call)
+        if answer.op != op or answer.t != call.t or answer.shard != self.number:
+            raise ShardError(f"shard {self.number} answered another call ({answer.op})")
+        if answer.status != "ok" and op != "status":
+            raise ShardError(f"shard {self.number} {op}: {answer.status} {answer.detail}")
+        return answer
+
+    def status(self) -> ShardAnswer:
+        return self.ask("status")
+
+    def candidates(self) -> Candidates:
+        a = self.ask("candidates")
+        ranks = _shape("ranks", a.ranks, (a.ranks.size if a.ranks is not None else 0,))
+        positions = _shape("positions", a.positions, (ranks.size, self.n_dims))
+        if ranks.size and (ranks.min() < 0 or ranks.max() >= max(self.n, 1)):
+            raise ShardError(f"shard {self.number}: landmark ranks outside [0, {self.n})")
+        return Candidates(ranks, positions, a.count)
+
+    def reference_sums(self, landmarks: Landmarks) -> ReferenceSums:
+        a = self.ask(
+            "reference_sums", landmarks=landmarks.positions, projection=landmarks.projection
+        )
+        r = landmarks.projection.shape[1]
+        self.index = _shape("index", a.index, (a.count,))
+        self.ids = _shape("ids", a.ids, (a.count,))
+        if a.count and (self.index.min() < 0 or self.index.max() >= self.n):
+            raise ShardError(f"shard {self.number}: particle rows outside [0, {self.n})")
+        self.size = a.count
+        return ReferenceSums(
+            a.count, _shape("total", a.total, (r,)), _shape("gram", a.gram, (r, r))
+        )
+
+    def centre(self, mean: np.ndarray) -> None:
+        self.ask("centre", mean=mean)
+
+    def snapshot_sums(self, landmarks: Landmarks) -> SnapshotSums:
+        a = self.ask(
+            "snapshot_sums", landmarks=landmarks.positions, projection=landmarks.projection
+        )
+        r_y = landmarks.projection.shape[1]
+        sum_x = _shape("sum_x", a.sum_x, (a.sum_x.size if a.sum_x is not None else 0,))
+        r = sum_x.size
+        return SnapshotSums(
+            a.count,
+            _shape("cross", a.cross, (r, r_y)),
+            _shape("gram", a.gram, (r_y, r_y)),
+            sum_x,
+            _shape("sum_y", a.sum_y, (r_y,)),
+        )
+
+    def moments(self, coefficients: np.ndarray) -> Moments:
+        a = self.ask("moments", coefficients=coefficients)
+        k = self._k = coefficients.shape[1]
+        return Moments(
+            a.count,
+            _shape("sum_squares", a.sum_squares, (k,)),
+            _shape("peak", a.peak, (k,)),
+            _shape("peak_index", a.peak_index, (k,)),
+        )
+
+    def scale(self, scale: np.ndarray) -> None:
+        self.ask("scale", scale=scale)
+
+    def rows(self, index: np.ndarray) -> Rows:
+        a = self.ask("rows", index=index)
+        where = _shape("where", a.where, (a.where.size if a.where is not None else 0,))
+        if where.size and (where.min() < 0 or where.max() >= index.size):
+            raise ShardError(f"shard {self.number}: rows outside the request")
+        return Rows(where, _shape("values", a.values, (where.size, self._k)))
+
+    def _assignment(self, a: ShardAnswer) -> Assignment:
+        sums = _shape("sums", a.sums, (self.n_sets, self._k))
+        return Assignment(sums, _shape("counts", a.counts, (self.n_sets,)), a.inertia, a.changed)
+
+    def assign(self, centers: np.ndarray, against: np.ndarray | None) -> Assignment:
+        return self._assignment(self.ask("assign", centers=centers, against=against))
+
+    def previous_sums(self, n_sets: int) -> Assignment:
+        return self._assignment(self.ask("previous_sums"))
+
+    def overlap(self, centers: np.ndarray, n_sets: int) -> np.ndarray:
+        a = self.ask("overlap", centers=centers)
+        return _shape("overlap", a.overlap, (self.n_sets, self.n_sets))
+
+    def commit(self, found: np.ndarray, mapping: np.ndarray) -> np.ndarray:
+        a = self.ask("commit", centers=found, mapping=mapping)
+        labels = _shape("labels", a.labels, (self.size,))
+        if labels.size and labels.max() >= self.n_sets:
+            raise ShardError(f"shard {self.number}: labels outside [0, {self.n_sets})")
+        return labels.astype(np.int64)
+
+
+class ReducerLoop:
+    """The reducer's side, without zenoh: ``poll`` asks every shard what it holds and fuses
+    the next snapshot time all of them hold (the sets to publish), or returns None."""
+
+    def __init__(
+        self,
+        params: OnlineCoherentSets,
+        shards: Sequence[RemoteShard],
+        *,
+        clock: Callable[[], float] = time.time,
+    ):
+        self.params = params
+        self.params_json = params_text(params)
+        self.shards = list(shards)
+        self.clock = clock
+        self.reducer: Reducer | None = None
+        self.reference_t: float | None = None
+        self.last_t = -np.inf
+        self.counts = {"updates": 0, "references": 0, "skipped": 0, "shard_errors": 0}
+        self.waiting = ""  # why the last poll fused nothing
+        self.update_ms: list[float] = []
+
+    def poll(self) -> CoherentSets | None:
+        for shard in self.shards:
+            shard.t = 0.0 if not np.isfinite(self.last_t) else self.last_t
+        statuses = [shard.status() for shard in self.shards]
+        not_ready = [s.shard for s in statuses if s.status != "ok"]
+        if not_ready:
+            self.waiting = f"shards {not_ready} have no reference yet"
+            return None
+        if any(s.params != self.params_json for s in statuses):
+            bad = [s.shard for s in statuses if s.params != self.params_json]
+            raise ShardError(f"shards {bad} run other estimator parameters than the reducer")
+        references = {(s.reference_t, s.n) for s in statuses}
+        if len(references) > 1:
+            self.waiting = f"shards disagree on the reference: {sorted(references)}"
+            return None
+        ((reference_t, n),) = references
+        assert reference_t is not None
+        if reference_t != self.reference_t:
+            self._start(reference_t, n)
+            return None
+        held = [set(s.times.tolist()) if s.times is not None else set() for s in statuses]
+        if not all(held):
+            self.waiting = "waiting for every shard's next snapshot"
+            return None
+        t = min(min(times) for times in held)
+        if not all(t in times for times in held):
+            # A shard already holds a later time: it never assembled this one.
+            self.counts["skipped"] += 1
+            log.warning("snapshot t=%g is not on every shard: skipped", t)
+            self.last_t = t
+            return None
+        return self._update(t)
+
+    def _start(self, reference_t: float, n: int) -> None:
+        reducer = Reducer(self.params, n, 2)
+        for shard in self.shards:
+            shard.t, shard.reference_t, shard.n = reference_t, reference_t, n
+        reducer.start(self.shards)
+        if sum(shard.size for shard in self.shards) != n:
+            raise ShardError("the shards' particles do not add up to the reference's")
+        self.reducer, self.reference_t, self.last_t = reducer, reference_t, reference_t
+        self.counts["references"] += 1
+        log.info("reference at t=%g: %d particles over %d shards", reference_t, n, len(self.shards))
+
+    def _update(self, t: float) -> CoherentSets:
+        assert self.reducer is not None
+        started = time.perf_counter()
+        for shard in self.shards:
+            shard.t = t
+        update = self.reducer.update(self.shards)
+        n = self.reducer.n
+        ids = np.empty(n, dtype=np.int64)
+        labels = np.empty(n, dtype=np.int64)
+        for shard, part in zip(self.shards, update.labels, strict=True):
+            ids[shard.index], labels[shard.index] = shard.ids, part
+        self.last_t = t
+        self.counts["updates"] += 1
+        self.update_ms.append((time.perf_counter() - started) * 1e3)
+        return CoherentSets(
+            t=t,
+            step=self.reducer.n_snapshots + 1,
+            ids=ids,
+            labels=labels,
+            eigenvalues=update.eigenvalues,
+            n_sets=int(self.params.n_sets),
+            n_observed=update.n_observed,
+            stamp=self.clock(),
+        )
