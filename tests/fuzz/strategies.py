@@ -135,14 +135,25 @@ SAMPLE_BUILDERS: dict[str, Callable[[], schemas.Message]] = {
     "mission_status": _mission_status,
     "crowd_regions": _crowd_regions,
     "shard_call": lambda: schemas.ShardCall(
-        op="commit", t=2.5, reference_t=0.0, n_sets=2,
-        centers=np.array([[0.5, -1.0], [1.5, 0.25]]), mapping=np.array([1, 0]),
-    ),  # fmt: skip
+        op="commit",
+        t=2.5,
+        reference_t=0.0,
+        n_sets=2,
+        centers=np.array([[0.5, -1.0], [1.5, 0.25]]),
+        mapping=np.array([1, 0]),
+    ),
     "shard_answer": lambda: schemas.ShardAnswer(
-        op="snapshot_sums", status="ok", shard=1, t=2.5, count=4,
-        cross=np.arange(6.0).reshape(2, 3), gram=np.eye(3), sum_x=np.ones(2),
-        sum_y=np.zeros(3), labels=np.array([0, 1, 1]),
-    ),  # fmt: skip
+        op="snapshot_sums",
+        status="ok",
+        shard=1,
+        t=2.5,
+        count=4,
+        cross=np.arange(6.0).reshape(2, 3),
+        gram=np.eye(3),
+        sum_x=np.ones(2),
+        sum_y=np.zeros(3),
+        labels=np.array([0, 1, 1]),
+    ),
 }
 """One builder per message kind (a kind without one is not fuzzed, and a test says so)."""
 
