@@ -403,7 +403,7 @@ def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
                  args.n_sets)  # fmt: skip
         last_status = time.monotonic()
         try:
-            while not stop.event.is_set():
+            while not stop.is_set():
                 try:
                     sets = loop.poll()
                 except ShardError as exc:
@@ -420,7 +420,7 @@ def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
                 if time.monotonic() - last_status > args.status_every:
                     last_status = time.monotonic()
                     log.info("status: updates=%d waiting: %s", published, loop.waiting or "-")
-                stop.event.wait(args.poll)
+                stop.wait(args.poll)
         finally:
             undeclare(token, publisher)
     stats = {

@@ -434,7 +434,13 @@ class ReducerLoop:
     def poll(self) -> CoherentSets | None:
         for shard in self.shards:
             shard.t = 0.0 if not np.isfinite(self.last_t) else self.last_t
-        statuses = [shard.status() for shard in self.shards]
+        statuses = []
+        for shard in self.shards:
+            try:
+                statuses.append(shard.status())
+            except ShardError as exc:  # not up (yet, or any more): waited for
+                self.waiting = f"shard {shard.number} does not answer ({exc})"
+                return None
         not_ready = [s.shard for s in statuses if s.status != "ok"]
         if not_ready:
             self.waiting = f"shards {not_ready} have no reference yet"
