@@ -24,11 +24,11 @@ estimator draws them, so the same seed gives the same landmarks and k-means numb
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import reduce
 from operator import add
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg
@@ -317,21 +317,31 @@ class Shard:
 
 # ---------------------------------------------------------------------- the reducer
 
+FanOut = Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]]
+"""How the reducer asks every shard one question: ``fan_out(ask, shards)`` is the list of
+``ask(shard)`` in shard order (``each`` asks one after the other; a service asks them all
+at once). The answers are added in shard order either way."""
+
+
+def each(ask: Callable[[Any], Any], shards: Sequence[Any]) -> list[Any]:
+    return [ask(shard) for shard in shards]
+
 
 class ShardedPoints:
     """The eigenfunction values spread over the shards, as k-means sees a point set: every
     question is asked of each shard and the answers added (in shard order)."""
 
-    def __init__(self, shards: Sequence[ShardLike], n: int):
+    def __init__(self, shards: Sequence[ShardLike], n: int, fan_out: FanOut | None = None):
         self.shards = shards
         self._n = n
+        self._each = fan_out or each
 
     @property
     def n(self) -> int:
         return self._n
 
     def rows(self, index: np.ndarray) -> np.ndarray:
-        parts = [shard.rows(index) for shard in self.shards]
+        parts = self._each(lambda shard: shard.rows(index), self.shards)
         out = np.empty((index.size, parts[0].values.shape[1]))
         filled = np.zeros(index.size, dtype=bool)
         for part in parts:
@@ -342,13 +352,13 @@ class ShardedPoints:
         return out
 
     def assign(self, centers: np.ndarray, against: np.ndarray | None = None) -> Assignment:
-        return reduce(add, (shard.assign(centers, against) for shard in self.shards))
+        return reduce(add, self._each(lambda shard: shard.assign(centers, against), self.shards))
 
     def previous_sums(self, n_sets: int) -> Assignment:
-        return reduce(add, (shard.previous_sums(n_sets) for shard in self.shards))
+        return reduce(add, self._each(lambda shard: shard.previous_sums(n_sets), self.shards))
 
     def overlap(self, centers: np.ndarray, n_sets: int) -> np.ndarray:
-        return reduce(add, (shard.overlap(centers, n_sets) for shard in self.shards))
+        return reduce(add, self._each(lambda shard: shard.overlap(centers, n_sets), self.shards))
 
 
 @dataclass(frozen=True)
@@ -371,7 +381,9 @@ class Reducer:
     Nystrom solver: the same seed draws the same landmarks and k-means numbers as the
     single estimator."""
 
-    def __init__(self, params: OnlineCoherentSets, n: int, n_dims: int):
+    def __init__(
+        self, params: OnlineCoherentSets, n: int, n_dims: int, fan_out: FanOut | None = None
+    ):
         if params.solver != "nystrom":
             raise ValueError("a sharded fusion needs the nystrom solver")
         if type(params.random_state) is not int:
@@ -388,6 +400,7 @@ class Reducer:
         self._feature_mean: np.ndarray | None = None
         self._gram_features_x: np.ndarray | None = None
         self._labelled = False
+        self._each: FanOut = fan_out or each
 
     def shard(self, index: np.ndarray) -> Shard:
         """A shard owning these particles, with this reducer's kernel and landmark order."""
@@ -409,18 +422,17 @@ class Reducer:
 
     def start(self, shards: Sequence[ShardLike]) -> None:
         """The reference: every shard has observed it."""
-        candidates = [shard.candidates() for shard in shards]
+        candidates = self._each(lambda shard: shard.candidates(), shards)
         if sum(c.n_observed for c in candidates) != self.n:
             raise ValueError("the shards' reference does not hold every particle")
         landmarks = self.landmarks(candidates, np.float64)
-        sums = reduce(add, (shard.reference_sums(landmarks) for shard in shards))
+        sums = reduce(add, self._each(lambda shard: shard.reference_sums(landmarks), shards))
         centre = bool(self.params.centre)
         mean = sums.total / sums.count if centre else np.zeros(sums.total.size)
         reg = _regulariser(float(self.params.eps), self.n, bool(self.params.scale_eps))
         gram = sums.gram - sums.count * np.outer(mean, mean) if centre else sums.gram.copy()
         gram[np.diag_indices_from(gram)] += reg
-        for shard in shards:
-            shard.centre(mean)
+        self._each(lambda shard: shard.centre(mean), shards)
         self._feature_mean, self._gram_features_x = mean, gram
 
     def update(self, shards: Sequence[ShardLike]) -> Update:
@@ -428,12 +440,12 @@ class Reducer:
         if self._gram_features_x is None:
             raise ValueError("the reducer has no reference")
         params = self.params
-        candidates = [shard.candidates() for shard in shards]
+        candidates = self._each(lambda shard: shard.candidates(), shards)
         n_observed = sum(c.n_observed for c in candidates)
         if n_observed == 0:
             raise ValueError("snapshot observes no particle (every row is NaN)")
         landmarks = self.landmarks(candidates, self.dtype)
-        sums = reduce(add, (shard.snapshot_sums(landmarks) for shard in shards))
+        sums = reduce(add, self._each(lambda shard: shard.snapshot_sums(landmarks), shards))
         cross, gram = sums.cross, sums.gram.copy()
         if params.centre:  # sums over (phi_y - mean): corrections of the raw sums
             mean_y = sums.sum_y / sums.count
@@ -446,18 +458,17 @@ class Reducer:
         eigenvalues, vectors = dominant_pencil(
             accumulator.mean, self._gram_features_x, self.n_eigenvectors
         )
-        moments = reduce(add, (shard.moments(vectors) for shard in shards))
+        moments = reduce(add, self._each(lambda shard: shard.moments(vectors), shards))
         scale = value_scale_of(moments.sum_squares, moments.peak, moments.count)
-        for shard in shards:
-            shard.scale(scale)
+        self._each(lambda shard: shard.scale(scale), shards)
         result = cluster_points(
-            ShardedPoints(shards, self.n),
+            ShardedPoints(shards, self.n, self._each),
             int(params.n_sets),
             self._rng,
             has_previous=self._labelled,
             n_init=int(params.n_init),
         )
-        labels = [shard.commit(result.found, result.mapping) for shard in shards]
+        labels = self._each(lambda shard: shard.commit(result.found, result.mapping), shards)
         self.accumulator = accumulator
         self.n_snapshots += 1
         self._labelled = True

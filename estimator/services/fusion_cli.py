@@ -422,11 +422,13 @@ def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
                     log.info("status: updates=%d waiting: %s", published, loop.waiting or "-")
                 stop.wait(args.poll)
         finally:
+            loop.close()
             undeclare(token, publisher)
     stats = {
         **loop.counts,
         **counter,
         "updates_published": published,
+        "calls_per_update": round(loop.counts["calls"] / published, 1) if published else None,
         "update_ms": summarise_ms(loop.update_ms),
         "bytes_per_update": (
             round((counter["bytes_sent"] + counter["bytes_received"]) / published)

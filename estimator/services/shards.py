@@ -22,6 +22,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -427,20 +428,30 @@ class ReducerLoop:
         self.reducer: Reducer | None = None
         self.reference_t: float | None = None
         self.last_t = -np.inf
-        self.counts = {"updates": 0, "references": 0, "skipped": 0, "shard_errors": 0}
+        self.counts = {
+            "updates": 0, "references": 0, "skipped": 0, "shard_errors": 0, "calls": 0,
+        }  # fmt: skip
+        # Every shard asked at once: a round costs the slowest shard's time, not the sum.
+        self._pool = ThreadPoolExecutor(max_workers=max(len(self.shards), 1))
         self.waiting = ""  # why the last poll fused nothing
         self.update_ms: list[float] = []
+
+    def fan_out(self, ask: Callable[[Any], Any], shards: Sequence[Any]) -> list[Any]:
+        """``ask`` of every shard at once, the answers in shard order."""
+        self.counts["calls"] += len(shards)
+        return list(self._pool.map(ask, shards))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
 
     def poll(self) -> CoherentSets | None:
         for shard in self.shards:
             shard.t = 0.0 if not np.isfinite(self.last_t) else self.last_t
-        statuses = []
-        for shard in self.shards:
-            try:
-                statuses.append(shard.status())
-            except ShardError as exc:  # not up (yet, or any more): waited for
-                self.waiting = f"shard {shard.number} does not answer ({exc})"
-                return None
+        try:
+            statuses: list[ShardAnswer] = self.fan_out(RemoteShard.status, self.shards)
+        except ShardError as exc:  # a shard not up (yet, or any more): waited for
+            self.waiting = f"a shard does not answer ({exc})"
+            return None
         not_ready = [s.shard for s in statuses if s.status != "ok"]
         if not_ready:
             self.waiting = f"shards {not_ready} have no reference yet"
@@ -471,7 +482,7 @@ class ReducerLoop:
         return self._update(t)
 
     def _start(self, reference_t: float, n: int) -> None:
-        reducer = Reducer(self.params, n, 2)
+        reducer = Reducer(self.params, n, 2, fan_out=self.fan_out)
         for shard in self.shards:
             shard.t, shard.reference_t, shard.n = reference_t, reference_t, n
         reducer.start(self.shards)

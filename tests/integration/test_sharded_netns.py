@@ -1,0 +1,141 @@
+"""A sharded fusion over several hosts: four shards in four network namespaces, one router
+each, against one fuser on the same observations.
+
+Hosts (network namespaces, as in test_netns.py): a hub "h" (router h, the world, an
+observer that sees the whole domain and misses a few particles, the single fusion, the
+reducer, and a comparer: tests/support/compare_sets.py) and four spokes s0..s3, each a router
+linked to router h and one shard (`swarm fusion --shard I/4`). Every world time both
+fusions publish, the comparer prints how far apart their eigenvalues and labels are; the
+test asserts rho^2 within 1e-9 and ARI 1.0 for every time, and measures the bytes that
+crossed the links per update (the veths' counters: the observations each shard receives
+and the reducer's calls) beside the reducer's own count of its calls' bytes.
+
+SHARD_NETNS_PARTICLES sets the particle count (default 20,000, a few minutes on a loaded
+2-core machine; docs/sharding.md gives a run at 200,000). Needs root and ``ip netns``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+
+import pytest
+from support import swarm_command
+from support.netns import Hosts, link_bytes, netns_unavailable
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+PORT = 7447
+LEASE = ("--cfg", "transport/link/tx/lease:2000", "--no-shm")
+LOCAL = ("-e", f"tcp/127.0.0.1:{PORT}", *LEASE)
+PARTICLES = int(os.environ.get("SHARD_NETNS_PARTICLES", "20000"))
+STEPS = int(os.environ.get("SHARD_NETNS_STEPS", "8"))
+STEP_S = float(os.environ.get("SHARD_NETNS_STEP_S", "4"))  # wall seconds per world step
+SHARDS = 4
+STARTUP = 90.0
+ESTIMATOR = ("--precision", "double", "--n-features", "100", "--seed", "0", "--window", "20")
+TESTS = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture
+def hosts():
+    why = netns_unavailable()
+    if why is not None:
+        pytest.skip(why)
+    spokes = [f"s{i}" for i in range(SHARDS)]
+    made = Hosts(["h", *spokes])
+    try:
+        for i, spoke in enumerate(spokes):
+            made.link("h", spoke, 20 + i)
+        yield made
+    finally:
+        made.delete()
+
+
+def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_path):
+    listen = ("-l", f"tcp/0.0.0.0:{PORT}")
+    spokes = [f"s{i}" for i in range(SHARDS)]
+    hub_router = start_process(
+        hosts.argv("h", *swarm_command("router", "--id", "router-h", *listen, *LEASE)),
+        ready="router router-h ready", timeout=STARTUP, name="router h",
+    )  # fmt: skip
+    for spoke in spokes:
+        up = f"tcp/{hosts.address['h' + spoke]}:{PORT}"
+        start_process(
+            hosts.argv(spoke, *swarm_command("router", "--id", f"router-{spoke}", *listen,
+                                             "-e", up, *LEASE)),
+            ready=f"router router-{spoke} ready", timeout=STARTUP, name=f"router {spoke}",
+        )  # fmt: skip
+    hub_router.wait_for_lines([rf"joined: router/router-{s}" for s in spokes], STARTUP)
+
+    def fusion(host: str, name: str, *args: str):
+        out = tmp_path / f"{name}.json"
+        argv = swarm_command("fusion", *LOCAL, "--id", "single" if not args else "sharded",
+                             *ESTIMATOR, "--out", str(out), *args)  # fmt: skip
+        return start_process(hosts.argv(host, *argv), name=name)
+
+    observer = start_process(
+        hosts.argv("h", *swarm_command("observer", *LOCAL, "--id", "o1", "--fov", "0", "2",
+                                       "0", "1", "--miss", "0.02")),
+        ready="observer o1 ready", timeout=STARTUP, name="observer",
+    )  # fmt: skip
+    single = fusion("h", "single")
+    shards = {s: fusion(s, f"shard{i}", "--shard", f"{i}/{SHARDS}") for i, s in enumerate(spokes)}
+    reducer = fusion("h", "reducer", "--reduce", str(SHARDS))
+    comparer = start_process(
+        hosts.argv("h", sys.executable, "-m", "support.compare_sets", str(PORT)),
+        env={**os.environ, "PYTHONPATH": TESTS}, name="comparer",
+    )  # fmt: skip
+    for process in (single, *shards.values()):
+        process.wait_for_lines(["fusion ready", "observer o1 joined"], STARTUP)
+    reducer.wait_for_line("fusion ready", STARTUP)
+    comparer.wait_for_line("comparing", STARTUP)
+    before = {s: link_bytes(hosts, s) for s in spokes}
+    started = time.monotonic()
+    world = start_process(
+        hosts.argv("h", *swarm_command("world", *LOCAL, "--flow", "double_gyre", "--particles",
+                                       str(PARTICLES), "--dt", "0.5", "--rate", str(1 / STEP_S),
+                                       "--steps", str(STEPS))),
+        ready="world ready", timeout=STARTUP, name="world",
+    )  # fmt: skip
+    world.wait_for_line("world done", STEPS * STEP_S + STARTUP)
+    # The last world time (the reference was an earlier one): both fusions' sets compared.
+    last = comparer.wait_for_line(rf"compare t={STEPS * 0.5:g} ", 10 * STEP_S + STARTUP)
+    elapsed = time.monotonic() - started
+    crossed = {s: link_bytes(hosts, s) - before[s] for s in spokes}
+
+    assert reducer.stop(signal.SIGINT, STARTUP) == 0, reducer.output
+    for process in (comparer, single, *shards.values(), world, observer):
+        assert process.stop(signal.SIGINT, STARTUP) == 0, process.output
+    stats = json.loads((tmp_path / "reducer.json").read_text())
+    single_stats = json.loads((tmp_path / "single.json").read_text())
+
+    lines = [line for line in comparer.output.splitlines() if line.startswith("compare ")]
+    compared = [dict(part.split("=") for part in line.split()[1:]) for line in lines]
+    assert last is not None and len(compared) >= STEPS - 2, comparer.output
+    worst = max(float(c["drho2"]) for c in compared)
+    assert worst < 1e-9, compared
+    assert all(float(c["ari"]) == 1.0 for c in compared), compared
+    assert all(c["same_step"] == "True" for c in compared), compared
+    assert stats["shard_errors"] == 0 and stats["answers_refused"] == 0, stats
+    updates = stats["updates_published"]
+    per_link = {s: round(b / updates) for s, b in crossed.items()}
+    summary = {
+        "particles": PARTICLES,
+        "updates": updates,
+        "compared": len(compared),
+        "max_drho2": worst,
+        "reducer_call_bytes_per_update": stats["bytes_per_update"],
+        "link_bytes_per_update": per_link,
+        "reducer_update_ms": stats["update_ms"],
+        "single_update_ms": single_stats["update_ms"],
+        "wall_s": round(elapsed, 1),
+    }
+    print("sharded netns:", json.dumps(summary, sort_keys=True))
+    out = os.environ.get("SHARD_NETNS_OUT")
+    if out:
+        with open(out, "w") as f:
+            json.dump(summary, f, indent=1, sort_keys=True)
