@@ -399,6 +399,8 @@ class Reducer:
         self.n_snapshots = 0
         self._feature_mean: np.ndarray | None = None
         self._gram_features_x: np.ndarray | None = None
+        # The reference's landmarks and feature mean: what a restarted shard is given back.
+        self.reference: tuple[Landmarks, np.ndarray] | None = None
         self._labelled = False
         self._each: FanOut = fan_out or each
 
@@ -434,6 +436,7 @@ class Reducer:
         gram[np.diag_indices_from(gram)] += reg
         self._each(lambda shard: shard.centre(mean), shards)
         self._feature_mean, self._gram_features_x = mean, gram
+        self.reference = (landmarks, mean)
 
     def update(self, shards: Sequence[ShardLike]) -> Update:
         """One later snapshot, which every shard has observed."""

@@ -28,6 +28,7 @@ from estimator.services.shards import (
     ShardError,
     ShardFuser,
     ShardHost,
+    ShardProgress,
     parse_shard,
     serve_shard_queries,
     shard_id,
@@ -169,7 +170,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="FILE",
         help="save the learned state to FILE (atomically) and, when FILE exists at start, "
-        "resume from it and replay the sensors' history after it",
+        "resume from it and replay the sensors' history after it (a shard saves its "
+        "reference there and its progress beside it; its reducer restores the rest)",
     )
     ck.add_argument(
         "--fresh",
@@ -220,8 +222,8 @@ def check_args(args: argparse.Namespace) -> None:
     if args.shard is not None or args.reduce is not None:
         if args.solver != "nystrom":
             raise ValueError("a sharded fusion needs --solver nystrom")
-        if args.checkpoint is not None:
-            raise ValueError("--checkpoint is not supported with --shard or --reduce")
+        if args.checkpoint is not None and args.reduce is not None:
+            raise ValueError("--checkpoint is not supported with --reduce")
     if args.shard is not None:
         parse_shard(args.shard)
     if args.reduce is not None and args.reduce < 1:
@@ -280,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
             log.error("%s", exc)
             return 1
     resume = None
-    if args.checkpoint is not None and args.checkpoint.exists():
+    if args.checkpoint is not None and args.checkpoint.exists() and args.shard is None:
         try:
             checkpoint = load_checkpoint(args.checkpoint)
             check_compatible(checkpoint, make_estimator(args), args.checkpoint)
@@ -334,8 +336,21 @@ def serve(
     ok = True
     with StopSignal() as stop, open_session(conf) as session:
         writer = None
-        if args.checkpoint is not None:
+        if args.checkpoint is not None and host is None:
             writer = CheckpointWriter(args.checkpoint, args.checkpoint_every)
+        if args.checkpoint is not None and host is not None:
+            progress = ShardProgress(args.checkpoint)
+            try:
+                saved = progress.load()
+            except ValueError as exc:
+                log.error("%s", exc)
+                return 1, None
+            host.on_reference, host.on_commit = progress.save_reference, progress.save_progress
+            if saved is not None:
+                host.restore_from(saved[0])
+                resume = saved[1], estimator
+                log.info("resuming shard from %s: reference t=%g, fused up to t=%g",
+                         args.checkpoint, saved[0].t, saved[1].t)  # fmt: skip
         service = FusionService(
             session,
             fuser,

@@ -23,11 +23,13 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from estimator.assembly import Snapshot
+from estimator.checkpoint import FusionCheckpoint
 from estimator.clustering import Assignment
 from estimator.fuser import Fuser
 from estimator.online import OnlineCoherentSets, plain_params
@@ -43,6 +45,7 @@ from estimator.sharding import (
     landmark_order,
 )
 from swarm.wire import keys, schemas
+from swarm.wire.jsonio import write_json
 from swarm.wire.queries import QueryWorker
 from swarm.wire.rejects import RejectCounter
 from swarm.wire.schemas import CoherentSets, SchemaError, ShardAnswer, ShardCall
@@ -104,14 +107,31 @@ class ShardHost:
         self._current: float | None = None
         self.dropped = 0  # snapshots pushed out of ``keep``
         self.answered = 0
+        self.needs_restore = False  # restarted from a saved reference: the reducer rebuilds
+        self.on_reference: Callable[[Snapshot], None] | None = None
+        self.on_commit: Callable[[float, int], None] | None = None  # (t, next index)
+        self._current_index = 0
+
+    def restore_from(self, reference: Snapshot) -> None:
+        """Start again from a saved reference (a restarted shard): the reducer's "restore"
+        call gives back what was derived from it and the last labels."""
+        with self._lock:
+            self._set_reference(reference)
+            self.needs_restore = True
+
+    def _set_reference(self, snapshot: Snapshot) -> None:
+        self._reference, self._held = snapshot, OrderedDict()
+        self._index = np.flatnonzero(snapshot.ids % self.n_shards == self.shard)
+        self._worker, self._current = None, None
 
     def offer(self, snapshot: Snapshot) -> None:
         """A snapshot the service assembled (a reference starts a new tracking)."""
         with self._lock:
             if snapshot.reference:
-                self._reference, self._held = snapshot, OrderedDict()
-                self._index = np.flatnonzero(snapshot.ids % self.n_shards == self.shard)
-                self._worker, self._current = None, None
+                self._set_reference(snapshot)
+                self.needs_restore = False
+                if self.on_reference is not None:
+                    self.on_reference(snapshot)
                 return
             self._held[snapshot.t] = snapshot
             while len(self._held) > self.keep:
@@ -142,27 +162,54 @@ class ShardHost:
                 n=int(reference.ids.size),
                 times=times,
                 params=self.params_json,
+                detail="needs restore" if self.needs_restore else "",
             )
         if call.reference_t != reference.t:
             raise ValueError(f"this shard's reference is t={reference.t:g}")
+        if call.op == "restore":
+            return self._restore(call, reference)
+        if self.needs_restore:
+            raise ValueError("this shard was restarted and waits for the reducer's restore")
         if call.op == "candidates":
             return self._candidates(call, reference)
         worker = self._worker
         if worker is None or self._current != call.t:
             raise ValueError(f"t={call.t:g} is not the snapshot this shard is at")
-        return self._reply(call, **_serve(worker, call, self._index, reference.ids))
+        answer = self._reply(call, **_serve(worker, call, self._index, reference.ids))
+        if call.op == "commit" and self.on_commit is not None:
+            self.on_commit(call.t, self._current_index)
+        return answer
+
+    def _new_worker(self, reference: Snapshot) -> Shard:
+        n = reference.ids.size
+        kernel, _ = self.params._check_params(n, reference.positions.shape[1])
+        worker = Shard(
+            self._index,
+            kernel,
+            landmark_order(self.params.random_state, n),
+            n_features=min(int(self.params.n_features), n),
+            precision=self.params.precision,
+        )
+        worker.observe(reference.positions[self._index])
+        return worker
+
+    def _restore(self, call: ShardCall, reference: Snapshot) -> ShardAnswer:
+        assert call.landmarks is not None and call.projection is not None
+        assert call.mean is not None
+        worker = self._new_worker(reference)
+        worker.reference_sums(Landmarks(call.landmarks, call.projection))
+        worker.centre(call.mean)
+        if call.labels is not None:
+            if call.labels.shape != (self._index.size,):
+                raise ValueError(f"{call.labels.size} labels for {self._index.size} particles")
+            worker.labels = call.labels.astype(np.intp)
+        self._worker, self._current, self.needs_restore = worker, None, False
+        log.info("restored from the reducer at t=%g (%d particles)", call.t, self._index.size)
+        return self._reply(call, count=int(self._index.size))
 
     def _candidates(self, call: ShardCall, reference: Snapshot) -> ShardAnswer:
         if call.t == reference.t:
-            n = reference.ids.size
-            kernel, _ = self.params._check_params(n, reference.positions.shape[1])
-            self._worker = Shard(
-                self._index,
-                kernel,
-                landmark_order(self.params.random_state, n),
-                n_features=min(int(self.params.n_features), n),
-                precision=self.params.precision,
-            )
+            self._worker = self._new_worker(reference)
             snapshot = reference
         else:
             if call.t not in self._held:
@@ -172,10 +219,10 @@ class ShardHost:
             snapshot = self._held[call.t]
             for t in [t for t in self._held if t <= call.t]:
                 del self._held[t]
-        if self._worker is None:
-            raise ValueError("this shard has not started from its reference")
-        self._worker.observe(snapshot.positions[self._index])
-        self._current = call.t
+            if self._worker is None:
+                raise ValueError("this shard has not started from its reference")
+            self._worker.observe(snapshot.positions[self._index])
+        self._current, self._current_index = call.t, snapshot.index + 1
         found = self._worker.candidates()
         return self._reply(
             call, ranks=found.ranks, positions=found.positions, count=found.n_observed
@@ -244,6 +291,56 @@ class ShardFuser(Fuser):
         self.host.offer(snapshot)
         self.fused += 1
         return None
+
+    def restore(self, checkpoint: FusionCheckpoint, estimator: OnlineCoherentSets) -> None:
+        """Resuming: the host holds the saved reference already (``ShardProgress``)."""
+        self.fused = checkpoint.fused
+
+
+class ShardProgress:
+    """A shard's saved state, so that a restarted shard resumes: its reference (written
+    once per tracking, ``path``) and the last world time its reducer fused (``path`` with
+    ".progress.json", after every update). The service then replays the sensors' history
+    after that time and the reducer restores the rest (``ReducerLoop``)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.progress = path.with_name(path.name + ".progress.json")
+        self._reference_t: float | None = None
+
+    def save_reference(self, snapshot: Snapshot) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with tmp.open("wb") as f:
+            np.savez(f, t=snapshot.t, ids=snapshot.ids, positions=snapshot.positions,
+                     generation=snapshot.generation)  # fmt: skip
+        tmp.replace(self.path)
+        self._reference_t = snapshot.t
+        self.save_progress(snapshot.t, 1)
+
+    def save_progress(self, t: float, index: int) -> None:
+        write_json(self.progress, {"reference_t": self._reference_t, "t": t, "index": index})
+
+    def load(self) -> tuple[Snapshot, FusionCheckpoint] | None:
+        """The saved reference and the checkpoint to resume the service from, or None when
+        nothing was saved; ValueError when what was saved does not fit together."""
+        if not self.path.exists() or not self.progress.exists():
+            return None
+        try:
+            with np.load(self.path) as saved:
+                t, ids = float(saved["t"]), saved["ids"].astype(np.int64)
+                positions, generation = saved["positions"], int(saved["generation"])
+            progress = json.loads(self.progress.read_text())
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"shard state {self.path}: {exc}") from None
+        if progress.get("reference_t") != t or positions.shape != (ids.size, 2):
+            raise ValueError(f"shard state {self.path}: the progress is not of this reference")
+        self._reference_t = t
+        reference = Snapshot(t, ids, positions, int(ids.size), {}, True, 0, generation, "saved")
+        checkpoint = FusionCheckpoint(
+            estimator={}, t=float(progress["t"]), tracked_ids=ids, index=int(progress["index"]),
+            fused=0, latest=None, written=time.time(),
+        )  # fmt: skip
+        return reference, checkpoint
 
 
 def serve_shard_queries(session: Any, key: str, host: ShardHost, rejects: RejectCounter) -> Any:
@@ -430,11 +527,13 @@ class ReducerLoop:
         self.last_t = -np.inf
         self.counts = {
             "updates": 0, "references": 0, "skipped": 0, "shard_errors": 0, "calls": 0,
+            "restores": 0,
         }  # fmt: skip
         # Every shard asked at once: a round costs the slowest shard's time, not the sum.
         self._pool = ThreadPoolExecutor(max_workers=max(len(self.shards), 1))
         self.waiting = ""  # why the last poll fused nothing
         self.update_ms: list[float] = []
+        self._labels: dict[int, np.ndarray] = {}  # each shard's last labels, to restore it
 
     def fan_out(self, ask: Callable[[Any], Any], shards: Sequence[Any]) -> list[Any]:
         """``ask`` of every shard at once, the answers in shard order."""
@@ -465,8 +564,15 @@ class ReducerLoop:
             return None
         ((reference_t, n),) = references
         assert reference_t is not None
+        restarted = [s.shard for s in statuses if s.detail == "needs restore"]
         if reference_t != self.reference_t:
+            if restarted:
+                self.waiting = f"shards {restarted} restarted from a reference I do not hold"
+                return None
             self._start(reference_t, n)
+            return None
+        if restarted:
+            self._restore([self.shards[i] for i in restarted])
             return None
         held = [set(s.times.tolist()) if s.times is not None else set() for s in statuses]
         if not all(held):
@@ -492,6 +598,17 @@ class ReducerLoop:
         self.counts["references"] += 1
         log.info("reference at t=%g: %d particles over %d shards", reference_t, n, len(self.shards))
 
+    def _restore(self, shards: Sequence[RemoteShard]) -> None:
+        assert self.reducer is not None and self.reducer.reference is not None
+        landmarks, mean = self.reducer.reference
+        for shard in shards:
+            shard.t = self.last_t
+            labels = self._labels.get(shard.number)
+            shard.ask("restore", landmarks=landmarks.positions, projection=landmarks.projection,
+                      mean=mean, labels=labels)  # fmt: skip
+            self.counts["restores"] += 1
+            log.info("shard %d restored at t=%g", shard.number, self.last_t)
+
     def _update(self, t: float) -> CoherentSets:
         assert self.reducer is not None
         started = time.perf_counter()
@@ -503,6 +620,7 @@ class ReducerLoop:
         labels = np.empty(n, dtype=np.int64)
         for shard, part in zip(self.shards, update.labels, strict=True):
             ids[shard.index], labels[shard.index] = shard.ids, part
+            self._labels[shard.number] = part
         self.last_t = t
         self.counts["updates"] += 1
         self.update_ms.append((time.perf_counter() - started) * 1e3)

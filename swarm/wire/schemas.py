@@ -528,6 +528,7 @@ SHARD_OPS = (
     "previous_sums",
     "overlap",
     "commit",
+    "restore",
 )
 SHARD_STATUSES = ("ok", "not_ready", "missing", "refused")
 MAX_SHARD_SIDE = 4096
@@ -551,6 +552,7 @@ _CALL_NEEDS = {
     "overlap": ("centers",),
     "commit": ("centers", "mapping"),
     "status": (),
+    "restore": ("landmarks", "projection", "mean"),
 }
 
 
@@ -569,7 +571,9 @@ def _set_labels(name: str, arr: np.ndarray) -> None:
 class ShardCall(Message):
     """The reducer's call to one shard: ``op`` (one of SHARD_OPS) on the snapshot of world
     time ``t`` in the tracking that began with the reference at ``reference_t``, with the
-    arrays that op needs (RULES say which)."""
+    arrays that op needs (RULES say which). "restore" rebuilds a restarted shard from its
+    saved reference: the reference landmarks, projection and feature mean, and its
+    particles' last labels."""
 
     KIND: ClassVar[str] = "shard_call"
     RULES: ClassVar[tuple[Rule, ...]] = (_call_complete,)
@@ -587,6 +591,10 @@ class ShardCall(Message):
     against: np.ndarray | None = wire(_MATRIX, default=None)  # (n_sets, k)
     index: np.ndarray | None = wire(_INDEX, default=None)  # (s,) particle rows
     mapping: np.ndarray | None = wire(_INDEX, default=None)  # (n_sets,)
+    labels: np.ndarray | None = wire(  # (the shard's particles,): a restored shard's
+        OrNone(Packed(I2, cap=lambda: MAX_PARTICLES, checks=(_set_labels,)), omit=True),
+        default=None,
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -595,7 +603,8 @@ class ShardAnswer(Message):
     not ("not_ready": no such snapshot yet, "missing": it never had it, "refused": the
     call does not fit, ``detail`` says how). ``status`` calls answer with the shard's
     reference time, ``n`` (particles tracked), ``times`` (snapshots held, ascending) and
-    ``params`` (the estimator's parameters as JSON, which the reducer's must equal). The
+    ``params`` (the estimator's parameters as JSON, which the reducer's must equal), and
+    ``detail`` "needs restore" from a shard restarted from its saved reference. The
     reducer checks every array's shape against its own sizes (estimator.services.reducer)."""
 
     KIND: ClassVar[str] = "shard_answer"

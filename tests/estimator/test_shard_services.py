@@ -16,6 +16,7 @@ from estimator.services.shards import (
     RemoteShard,
     ShardError,
     ShardHost,
+    ShardProgress,
     parse_shard,
 )
 from robots.flows import DoubleGyre, advect, uniform_particles
@@ -73,6 +74,49 @@ def test_reducer_over_shard_hosts_equals_the_single_fuser(n_shards):
         assert np.array_equal(mine.labels, theirs.labels)
         assert (mine.step, mine.n_observed) == (theirs.step, theirs.n_observed)
     assert counter["bytes"] > 0
+
+
+def test_a_restarted_shard_is_restored_and_no_update_is_lost(tmp_path):
+    """Shard 1 stops after the second update; a new one starts from its saved state, is
+    given the snapshots it missed (the service replays them from the sensors' history),
+    the reducer restores it, and every update equals the single fuser's."""
+    stream = snapshots(steps=7)
+    single = Fuser(OnlineCoherentSets(**PARAMS))
+    expected = [single.fuse(s) for s in stream][1:]
+    hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, 2) for i in range(2)]
+    progress = ShardProgress(tmp_path / "shard1.npz")
+    hosts[1].on_reference, hosts[1].on_commit = progress.save_reference, progress.save_progress
+    calls = [through_bytes(h, {"bytes": 0}) for h in hosts]
+    remotes = [RemoteShard(i, lambda c, i=i: calls[i](c), 3) for i in range(2)]
+    loop = ReducerLoop(OnlineCoherentSets(**PARAMS), remotes)
+    got = []
+    for snapshot in stream[:3]:
+        for host in hosts:
+            host.offer(snapshot)
+        got.extend(iter(loop.poll, None))
+    assert len(got) == 2
+    for snapshot in stream[3:5]:  # shard 1 is down: the reducer waits
+        hosts[0].offer(snapshot)
+    calls[1] = lambda call: (_ for _ in ()).throw(ShardError("no answer"))
+    assert loop.poll() is None and "does not answer" in loop.waiting
+    saved = progress.load()
+    assert saved is not None
+    reference, checkpoint = saved
+    assert checkpoint.t == stream[2].t and reference.t == stream[0].t
+    hosts[1] = ShardHost(OnlineCoherentSets(**PARAMS), 1, 2)
+    hosts[1].restore_from(reference)
+    calls[1] = through_bytes(hosts[1], {"bytes": 0})
+    for snapshot in stream[3:]:
+        hosts[1].offer(snapshot)
+        if snapshot.t > stream[4].t:
+            hosts[0].offer(snapshot)
+    got.extend(iter(loop.poll, None))  # the restore
+    got.extend(iter(loop.poll, None))
+    assert loop.counts["restores"] == 1
+    assert [s.t for s in got] == [s.t for s in expected]
+    for mine, theirs in zip(got, expected, strict=True):
+        assert np.abs(mine.eigenvalues - theirs.eigenvalues).max() < 1e-9
+        assert np.array_equal(mine.labels, theirs.labels)
 
 
 def test_a_snapshot_one_shard_never_had_is_skipped():

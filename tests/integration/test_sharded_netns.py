@@ -8,7 +8,9 @@ linked to router h and one shard (`swarm fusion --shard I/4`). Every world time 
 fusions publish, the comparer prints how far apart their eigenvalues and labels are; the
 test asserts rho^2 within 1e-9 and ARI 1.0 for every time, and measures the bytes that
 crossed the links per update (the veths' counters: the observations each shard receives
-and the reducer's calls) beside the reducer's own count of its calls' bytes.
+and the reducer's calls) beside the reducer's own count of its calls' bytes. Shard 2 is
+killed (SIGKILL) mid-run and started again: it resumes from its saved reference, and the
+reducer publishes every world time the single fuser does.
 
 SHARD_NETNS_PARTICLES sets the particle count (default 20,000, a few minutes on a loaded
 2-core machine; docs/sharding.md gives a run at 200,000). Needs root and ``ip netns``.
@@ -77,13 +79,17 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
                              *ESTIMATOR, "--out", str(out), *args)  # fmt: skip
         return start_process(hosts.argv(host, *argv), name=name)
 
+    def shard(i: int, name: str):
+        saved = str(tmp_path / f"shard{i}.npz")
+        return fusion(spokes[i], name, "--shard", f"{i}/{SHARDS}", "--checkpoint", saved)
+
     observer = start_process(
         hosts.argv("h", *swarm_command("observer", *LOCAL, "--id", "o1", "--fov", "0", "2",
                                        "0", "1", "--miss", "0.02")),
         ready="observer o1 ready", timeout=STARTUP, name="observer",
     )  # fmt: skip
     single = fusion("h", "single")
-    shards = {s: fusion(s, f"shard{i}", "--shard", f"{i}/{SHARDS}") for i, s in enumerate(spokes)}
+    shards = {s: shard(i, f"shard{i}") for i, s in enumerate(spokes)}
     reducer = fusion("h", "reducer", "--reduce", str(SHARDS))
     comparer = start_process(
         hosts.argv("h", sys.executable, "-m", "support.compare_sets", str(PORT)),
@@ -101,6 +107,18 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
                                        "--steps", str(STEPS))),
         ready="world ready", timeout=STARTUP, name="world",
     )  # fmt: skip
+    # Shard 2 is killed once two updates are out, and started again once the single fuser
+    # has fused on without it: it resumes from its saved reference, the sensors' history
+    # gives back what it missed, the reducer restores it, and no update is lost.
+    reducer.wait_for_line(r"published sets t=\S+ step=3 ", STEPS * STEP_S + STARTUP)
+    assert shards["s2"].kill() == -signal.SIGKILL
+    reducer.wait_for_line("a shard does not answer", STARTUP)
+    # The reducer fused at most 3 snapshots after the reference before the kill landed.
+    while int(single.wait_for_line(r"snapshots=(\d+)", STARTUP).group(1)) < min(6, STEPS):
+        pass
+    shards["s2"] = shard(2, "shard2 again")
+    shards["s2"].wait_for_line(r"resuming shard from .* fused up to t=\S+", STARTUP)
+    reducer.wait_for_line("shard 2 restored", STARTUP)
     world.wait_for_line("world done", STEPS * STEP_S + STARTUP)
     # The last world time (the reference was an earlier one): both fusions' sets compared.
     last = comparer.wait_for_line(rf"compare t={STEPS * 0.5:g} ", 10 * STEP_S + STARTUP)
@@ -113,6 +131,7 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     stats = json.loads((tmp_path / "reducer.json").read_text())
     single_stats = json.loads((tmp_path / "single.json").read_text())
 
+    updates = stats["updates_published"]
     lines = [line for line in comparer.output.splitlines() if line.startswith("compare ")]
     compared = [dict(part.split("=") for part in line.split()[1:]) for line in lines]
     assert last is not None and len(compared) >= STEPS - 2, comparer.output
@@ -120,8 +139,11 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     assert worst < 1e-9, compared
     assert all(float(c["ari"]) == 1.0 for c in compared), compared
     assert all(c["same_step"] == "True" for c in compared), compared
-    assert stats["shard_errors"] == 0 and stats["answers_refused"] == 0, stats
-    updates = stats["updates_published"]
+    assert stats["answers_refused"] == 0 and stats["skipped"] == 0, stats
+    assert stats["restores"] == 1, stats
+    # No update lost: every world time the single fuser published after the reference,
+    # the reducer published too (and it was compared).
+    assert updates == single_stats["updates_published"] == len(compared), (stats, single_stats)
     per_link = {s: round(b / updates) for s, b in crossed.items()}
     summary = {
         "particles": PARTICLES,
@@ -131,6 +153,8 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
         "reducer_call_bytes_per_update": stats["bytes_per_update"],
         "link_bytes_per_update": per_link,
         "reducer_update_ms": stats["update_ms"],
+        "calls_per_update": stats["calls_per_update"],
+        "shard_errors": stats["shard_errors"],
         "single_update_ms": single_stats["update_ms"],
         "wall_s": round(elapsed, 1),
     }
