@@ -399,7 +399,8 @@ def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
     """The reducer of ``--reduce N`` shards until a signal: poll them, fuse, publish."""
     params = make_estimator(args)
     n_shards = int(args.reduce)
-    counter = {"bytes_sent": 0, "bytes_received": 0, "answers_refused": 0}
+    counter = {"bytes_sent": 0, "bytes_received": 0, "answers_refused": 0,
+               "poll_bytes_sent": 0, "poll_bytes_received": 0}  # fmt: skip
     errors = LogThrottle(args.status_every, burst=5)
     published = 0
     with StopSignal() as stop, open_session(conf) as session:

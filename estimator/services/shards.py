@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 
 KEEP = 256  # snapshots a shard holds for its reducer at most (older ones are dropped)
 CALL_TIMEOUT = 10.0  # s a reducer waits for one shard's answer
+NO_REFERENCE = -schemas.MAX_TIME  # the reference time a reducer's calls carry before it has one
 
 
 def shard_key(shard_id: str) -> str:
@@ -161,7 +162,8 @@ class ShardHost:
                 reference_t=reference.t,
                 n=int(reference.ids.size),
                 times=times,
-                params=self.params_json,
+                # Once the reducer works on this reference it has checked them: not resent.
+                params="" if call.reference_t == reference.t else self.params_json,
                 detail="needs restore" if self.needs_restore else "",
             )
         if call.reference_t != reference.t:
@@ -373,13 +375,15 @@ def zenoh_caller(
 
     def call(request: ShardCall) -> ShardAnswer:
         data = request.to_bytes()
-        counter["bytes_sent"] += len(data)
+        # Updates' calls apart from the polls (which cost as long as the shards are idle).
+        prefix = "poll_" if request.op == "status" else ""
+        counter[prefix + "bytes_sent"] += len(data)
         for reply in session.get(key, payload=data, timeout=timeout):
             if reply.ok is None:
                 text = bytes(reply.err.payload.to_bytes()).decode("utf-8", "replace")
                 raise ShardError(f"{key}: {text[:300]}")
             raw = reply.ok.payload.to_bytes()
-            counter["bytes_received"] += len(raw)
+            counter[prefix + "bytes_received"] += len(raw)
             try:
                 return ShardAnswer.from_bytes(raw)
             except SchemaError as exc:
@@ -404,7 +408,7 @@ class RemoteShard:
     def __init__(self, number: int, call: Caller, n_sets: int, n_dims: int = 2):
         self.number, self._call, self.n_sets, self.n_dims = number, call, n_sets, n_dims
         self.t = 0.0
-        self.reference_t = 0.0
+        self.reference_t = NO_REFERENCE
         self.n = 0
         self.size = 0  # particles this shard owns
         self.index = np.zeros(0, dtype=np.int64)
@@ -527,7 +531,7 @@ class ReducerLoop:
         self.last_t = -np.inf
         self.counts = {
             "updates": 0, "references": 0, "skipped": 0, "shard_errors": 0, "calls": 0,
-            "restores": 0,
+            "restores": 0, "polls": 0,
         }  # fmt: skip
         # Every shard asked at once: a round costs the slowest shard's time, not the sum.
         self._pool = ThreadPoolExecutor(max_workers=max(len(self.shards), 1))
@@ -535,9 +539,11 @@ class ReducerLoop:
         self.update_ms: list[float] = []
         self._labels: dict[int, np.ndarray] = {}  # each shard's last labels, to restore it
 
-    def fan_out(self, ask: Callable[[Any], Any], shards: Sequence[Any]) -> list[Any]:
+    def fan_out(
+        self, ask: Callable[[Any], Any], shards: Sequence[Any], counted: str = "calls"
+    ) -> list[Any]:
         """``ask`` of every shard at once, the answers in shard order."""
-        self.counts["calls"] += len(shards)
+        self.counts[counted] += len(shards)
         return list(self._pool.map(ask, shards))
 
     def close(self) -> None:
@@ -547,7 +553,7 @@ class ReducerLoop:
         for shard in self.shards:
             shard.t = 0.0 if not np.isfinite(self.last_t) else self.last_t
         try:
-            statuses: list[ShardAnswer] = self.fan_out(RemoteShard.status, self.shards)
+            statuses: list[ShardAnswer] = self.fan_out(RemoteShard.status, self.shards, "polls")
         except ShardError as exc:  # a shard not up (yet, or any more): waited for
             self.waiting = f"a shard does not answer ({exc})"
             return None
@@ -555,8 +561,8 @@ class ReducerLoop:
         if not_ready:
             self.waiting = f"shards {not_ready} have no reference yet"
             return None
-        if any(s.params != self.params_json for s in statuses):
-            bad = [s.shard for s in statuses if s.params != self.params_json]
+        bad = [s.shard for s in statuses if s.params and s.params != self.params_json]
+        if bad:
             raise ShardError(f"shards {bad} run other estimator parameters than the reducer")
         references = {(s.reference_t, s.n) for s in statuses}
         if len(references) > 1:
@@ -566,6 +572,9 @@ class ReducerLoop:
         assert reference_t is not None
         restarted = [s.shard for s in statuses if s.detail == "needs restore"]
         if reference_t != self.reference_t:
+            if any(not s.params for s in statuses):  # (a shard that has not said yet)
+                self.waiting = "waiting for every shard's parameters"
+                return None
             if restarted:
                 self.waiting = f"shards {restarted} restarted from a reference I do not hold"
                 return None

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sys
 import time
@@ -119,10 +120,12 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     shards["s2"] = shard(2, "shard2 again")
     shards["s2"].wait_for_line(r"resuming shard from .* fused up to t=\S+", STARTUP)
     reducer.wait_for_line("shard 2 restored", STARTUP)
-    world.wait_for_line("world done", STEPS * STEP_S + STARTUP)
-    # The last world time (the reference was an earlier one): both fusions' sets compared.
-    last = comparer.wait_for_line(rf"compare t={STEPS * 0.5:g} ", 10 * STEP_S + STARTUP)
+    world.wait_for_line("world done", 3 * STEPS * STEP_S + STARTUP)
+    # The reducer fuses the last world time (after catching up on what the restarted shard
+    # missed); the single fuser's count is read from its --out at exit.
+    reducer.wait_for_line(rf"published sets t={STEPS * 0.5:g} ", 3 * STEPS * STEP_S + STARTUP)
     elapsed = time.monotonic() - started
+    time.sleep(2.0)  # the last sets' way to the comparer (lost ones are not waited for)
     crossed = {s: link_bytes(hosts, s) - before[s] for s in spokes}
 
     assert reducer.stop(signal.SIGINT, STARTUP) == 0, reducer.output
@@ -134,16 +137,21 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     updates = stats["updates_published"]
     lines = [line for line in comparer.output.splitlines() if line.startswith("compare ")]
     compared = [dict(part.split("=") for part in line.split()[1:]) for line in lines]
-    assert last is not None and len(compared) >= STEPS - 2, comparer.output
+    # The sets go out with congestion control "drop": at 200,000 particles (1 MB each) the
+    # comparer may miss some; every pair it got must be equal, and most must arrive.
+    assert len(compared) >= STEPS // 2, comparer.output
     worst = max(float(c["drho2"]) for c in compared)
     assert worst < 1e-9, compared
     assert all(float(c["ari"]) == 1.0 for c in compared), compared
     assert all(c["same_step"] == "True" for c in compared), compared
     assert stats["answers_refused"] == 0 and stats["skipped"] == 0, stats
     assert stats["restores"] == 1, stats
-    # No update lost: every world time the single fuser published after the reference,
-    # the reducer published too (and it was compared).
-    assert updates == single_stats["updates_published"] == len(compared), (stats, single_stats)
+    # No update lost: the reducer published as many updates as the single fuser, one per
+    # world time in order (its log: steps 2, 3, ... at t = 0.5, 1.0, ...).
+    assert updates == single_stats["updates_published"], (stats, single_stats)
+    published = [(float(t), int(step)) for t, step in
+                 re.findall(r"published sets t=(\S+) step=(\d+) ", reducer.output)]  # fmt: skip
+    assert [step for _, step in published] == list(range(2, updates + 2)), published
     per_link = {s: round(b / updates) for s, b in crossed.items()}
     summary = {
         "particles": PARTICLES,
@@ -154,6 +162,10 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
         "link_bytes_per_update": per_link,
         "reducer_update_ms": stats["update_ms"],
         "calls_per_update": stats["calls_per_update"],
+        "reducer_poll_bytes_per_update": round(
+            (stats["poll_bytes_sent"] + stats["poll_bytes_received"]) / updates
+        ),
+        "restores": stats["restores"],
         "shard_errors": stats["shard_errors"],
         "single_update_ms": single_stats["update_ms"],
         "wall_s": round(elapsed, 1),
