@@ -439,9 +439,19 @@ class Reducer:
         self.reference = (landmarks, mean)
 
     def update(self, shards: Sequence[ShardLike]) -> Update:
-        """One later snapshot, which every shard has observed."""
+        """One later snapshot, which every shard has observed. If it fails half-way (a
+        shard lost), the reducer is as before it, its random numbers included, so the
+        same snapshot can be asked again."""
         if self._gram_features_x is None:
             raise ValueError("the reducer has no reference")
+        state = self._rng.bit_generator.state
+        try:
+            return self._update(shards, self._gram_features_x)
+        except BaseException:
+            self._rng.bit_generator.state = state
+            raise
+
+    def _update(self, shards: Sequence[ShardLike], gram_features_x: np.ndarray) -> Update:
         params = self.params
         candidates = self._each(lambda shard: shard.candidates(), shards)
         n_observed = sum(c.n_observed for c in candidates)
@@ -459,7 +469,7 @@ class Reducer:
         decay = 0.0 if params.operator == "offline" else float(params.decay)
         accumulator = self.accumulator.added(term, decay)
         eigenvalues, vectors = dominant_pencil(
-            accumulator.mean, self._gram_features_x, self.n_eigenvectors
+            accumulator.mean, gram_features_x, self.n_eigenvectors
         )
         moments = reduce(add, self._each(lambda shard: shard.moments(vectors), shards))
         scale = value_scale_of(moments.sum_squares, moments.peak, moments.count)

@@ -90,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             ShardHost(OnlineCoherentSets(**params), i, args.shards) for i in range(args.shards)
         ]
         remotes = [RemoteShard(i, caller(h), 3) for i, h in enumerate(hosts)]
-        loop = ReducerLoop(OnlineCoherentSets(**params), remotes)
-        loop.fan_out = lambda ask, shards: [ask(shard) for shard in shards]  # type: ignore[method-assign]
+        loop = ReducerLoop(OnlineCoherentSets(**params), remotes, parallel=False)
         got, update_ms = [], []
         for snapshot in stream:
             for host in hosts:

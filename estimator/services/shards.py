@@ -112,6 +112,8 @@ class ShardHost:
         self.on_reference: Callable[[Snapshot], None] | None = None
         self.on_commit: Callable[[float, int], None] | None = None  # (t, next index)
         self._current_index = 0
+        self._committed: float | None = None  # the last time labelled, and the labels before
+        self._prior_labels: np.ndarray | None = None
 
     def restore_from(self, reference: Snapshot) -> None:
         """Start again from a saved reference (a restarted shard): the reducer's "restore"
@@ -177,6 +179,8 @@ class ShardHost:
         worker = self._worker
         if worker is None or self._current != call.t:
             raise ValueError(f"t={call.t:g} is not the snapshot this shard is at")
+        if call.op == "commit":
+            self._committed, self._prior_labels = call.t, worker.labels
         answer = self._reply(call, **_serve(worker, call, self._index, reference.ids))
         if call.op == "commit" and self.on_commit is not None:
             self.on_commit(call.t, self._current_index)
@@ -219,10 +223,14 @@ class ShardHost:
                 gone = later or (self._current is not None and call.t < self._current)
                 return self._reply(call, "missing" if gone else "not_ready")
             snapshot = self._held[call.t]
-            for t in [t for t in self._held if t <= call.t]:
+            # Kept until the reducer asks for a later time: an update that failed half-way
+            # (a shard lost) is asked again for the same time.
+            for t in [t for t in self._held if t < call.t]:
                 del self._held[t]
             if self._worker is None:
                 raise ValueError("this shard has not started from its reference")
+            if self._committed == call.t:  # that retry: the labels from before it
+                self._worker.labels = self._prior_labels
             self._worker.observe(snapshot.positions[self._index])
         self._current, self._current_index = call.t, snapshot.index + 1
         found = self._worker.candidates()
@@ -521,9 +529,11 @@ class ReducerLoop:
         shards: Sequence[RemoteShard],
         *,
         clock: Callable[[], float] = time.time,
+        parallel: bool = True,
     ):
         self.params = params
         self.params_json = params_text(params)
+        self.parallel = parallel  # False: one shard after the other (to time each call)
         self.shards = list(shards)
         self.clock = clock
         self.reducer: Reducer | None = None
@@ -544,6 +554,8 @@ class ReducerLoop:
     ) -> list[Any]:
         """``ask`` of every shard at once, the answers in shard order."""
         self.counts[counted] += len(shards)
+        if not self.parallel:
+            return [ask(shard) for shard in shards]
         return list(self._pool.map(ask, shards))
 
     def close(self) -> None:

@@ -119,6 +119,47 @@ def test_a_restarted_shard_is_restored_and_no_update_is_lost(tmp_path):
         assert np.array_equal(mine.labels, theirs.labels)
 
 
+@pytest.mark.parametrize("fails_at", ["assign", "commit"])
+def test_an_update_that_fails_half_way_is_asked_again_and_equals_the_single_fuser(fails_at):
+    """Shard 1 does not answer one call of the second update (lost, back at once): the
+    update fails, the reducer is as before it (random numbers too), the same time is
+    fused again, and every update equals the single fuser's."""
+    stream = snapshots(steps=5)
+    single = Fuser(OnlineCoherentSets(**PARAMS))
+    expected = [single.fuse(s) for s in stream][1:]
+    hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, 2) for i in range(2)]
+    calls = [through_bytes(h, {"bytes": 0}) for h in hosts]
+    seen = {"commit": 0, "assign": 0}
+
+    def flaky(call: ShardCall) -> ShardAnswer:
+        if call.op in seen and call.t == stream[2].t:
+            seen[call.op] += 1
+            if call.op == fails_at and seen[call.op] == 1:
+                raise ShardError("no answer")
+        return calls[1](call)
+
+    remotes = [RemoteShard(0, calls[0], 3), RemoteShard(1, flaky, 3)]
+    loop = ReducerLoop(OnlineCoherentSets(**PARAMS), remotes)
+    got, failures = [], 0
+    for snapshot in stream:
+        for host in hosts:
+            host.offer(snapshot)
+        while True:
+            try:
+                sets = loop.poll()
+            except ShardError:
+                failures += 1
+                continue
+            if sets is None:
+                break
+            got.append(sets)
+    assert failures == 1
+    assert [s.t for s in got] == [s.t for s in expected]
+    for mine, theirs in zip(got, expected, strict=True):
+        assert np.abs(mine.eigenvalues - theirs.eigenvalues).max() < 1e-9
+        assert np.array_equal(mine.labels, theirs.labels)
+
+
 def test_a_snapshot_one_shard_never_had_is_skipped():
     stream = snapshots(steps=4)
     hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, 2) for i in range(2)]
