@@ -356,10 +356,14 @@ class FusionService:
                 self._presence_ignored += 1
                 return
         guard = self._guards.get(process.role)
-        if joined and guard is not None:  # a live sensor is subscribed to even mid-flood
+        if guard is not None:  # a live sensor is subscribed to even mid-flood
             channel = self._sources[process.role]
             assert channel is not None
-            guard.allow(channel.channel.key(id=process.id))
+            key = channel.channel.key(id=process.id)
+            if joined:
+                guard.allow(key)
+            else:
+                guard.forget(key)
         with self._live_lock:
             if joined:
                 self._live.setdefault(source)
@@ -666,5 +670,17 @@ class FusionService:
             f"status: updates={s['updates_published']} snapshots={s['snapshots_assembled']} "
             f"accepted={s['accepted']} rejected={sum(s['rejected'].values())} "
             f"late={s['late_dropped']} tracked={s['tracked_particles']} "
-            f"live={','.join(s['sources']['live']) or '-'} backlog={self._work.qsize()}"
+            f"live={_names(s['sources']['live'])} backlog={self._work.qsize()}"
         )
+
+
+STATUS_NAMES = 8  # live sources named in a status line; more are counted
+
+
+def _names(names: list[str]) -> str:
+    """``a,b,c``, or the first STATUS_NAMES and how many more (a presence flood is 1,000)."""
+    if not names:
+        return "-"
+    shown = ",".join(names[:STATUS_NAMES])
+    more = len(names) - STATUS_NAMES
+    return f"{shown} (+{more} more)" if more > 0 else shown

@@ -9,6 +9,14 @@ subscription for one subscription per key it has heard within budget (or was tol
 ``allow``), leaving the flooder's key out: the router then drops the flood before it
 reaches this session. After a penalty (doubling for each new offence, up to a bound) the
 key is let in again. ``SubscriptionPlan`` is the zenoh-free decision.
+
+The per-key subscriptions are few on purpose: zenoh-python gives each subscriber with a
+Python callback a thread of its own, and declaring one costs ~1.5 ms here, more while the
+router is flooded. Following every key ever announced (1,000 fake presence tokens, once)
+made the next shut-out declare 1,000 subscribers and stalled the fusion's session for
+seconds (`swarm bench soak --attacks all`). So the plan follows at most ``MAX_FOLLOWED``
+keys while a flooder is out: the most recently heard within budget first, then the live
+presence tokens' keys that have sent nothing yet.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -32,12 +40,17 @@ PENALTY_S = 30.0
 """The first shut-out (s). Letting a flooder in again costs a second or so of late updates
 while it is noticed again (measured: ~0.3 s p95), so it is not done often."""
 MAX_PENALTY_S = 600.0
-MAX_KEYS = 1024
+MAX_FOLLOWED = 64
+"""Per-key subscriptions held while a key is shut out: more senders than this of one role
+lose their data for the penalty (open mode only: a secure router stops floods itself)."""
+MAX_HEARD = 1024
+"""Keys remembered as heard (least recently heard forgotten first): bounds the memory an
+attacker sending one valid-sized sample on each of many keys can take."""
 
 
 class SubscriptionPlan:
     """Which subscriptions to hold: the wildcard while no key is shut out, else one per
-    known key that is not. Not thread-safe (GuardedSubscriber holds the lock)."""
+    followed key that is not. Not thread-safe (GuardedSubscriber holds the lock)."""
 
     def __init__(
         self,
@@ -46,23 +59,41 @@ class SubscriptionPlan:
         box_after: int = BOX_AFTER,
         penalty: float = PENALTY_S,
         max_penalty: float = MAX_PENALTY_S,
-        max_keys: int = MAX_KEYS,
+        max_followed: int = MAX_FOLLOWED,
+        max_heard: int = MAX_HEARD,
     ):
         self.wildcard = wildcard
         self.box_after, self.penalty, self.max_penalty = box_after, penalty, max_penalty
-        self.max_keys = max_keys
-        self.known: set[str] = set()
+        self.max_followed, self.max_heard = max_followed, max_heard
+        self._heard: OrderedDict[str, None] = OrderedDict()  # least recently heard first
+        self._announced: set[str] = set()  # keys of live presence tokens
         self.boxed: dict[str, float] = {}  # key -> shut out until (clock time)
         self._offences: Counter[str] = Counter()
         self._refused_run: Counter[str] = Counter()  # refusals since the last admission
+        self._followed: frozenset[str] = frozenset()  # what wanted() last chose
 
     def heard(self, key: str) -> bool:
-        """``key`` sent within budget (or presence named it); True if the plan changed."""
+        """``key`` sent within budget; True if the plan changed."""
         self._refused_run.pop(key, None)
-        if key in self.known or len(self.known) >= self.max_keys:
-            return False
-        self.known.add(key)
-        return bool(self.boxed) and key not in self.boxed
+        self._heard[key] = None
+        self._heard.move_to_end(key)
+        if len(self._heard) > self.max_heard:
+            self._heard.popitem(last=False)
+        return self._unfollowed(key)
+
+    def announced(self, key: str) -> bool:
+        """A live presence token names ``key``'s sender; True if the plan changed."""
+        self._announced.add(key)
+        return self._unfollowed(key)
+
+    def gone(self, key: str) -> bool:
+        """``key``'s presence token left; True if the plan changed."""
+        self._announced.discard(key)
+        self._heard.pop(key, None)
+        return key in self._followed
+
+    def _unfollowed(self, key: str) -> bool:
+        return bool(self.boxed) and key not in self.boxed and key not in self._followed
 
     def refused(self, key: str, now: float) -> float | None:
         """One refusal of ``key``; the penalty in seconds if that shuts it out now."""
@@ -75,7 +106,7 @@ class SubscriptionPlan:
         penalty = min(self.max_penalty, self.penalty * 2 ** self._offences[key])
         self._offences[key] += 1
         self.boxed[key] = now + penalty
-        self.known.discard(key)
+        self._heard.pop(key, None)
         return penalty
 
     def expire(self, now: float) -> list[str]:
@@ -90,8 +121,12 @@ class SubscriptionPlan:
 
     def wanted(self) -> frozenset[str]:
         if not self.boxed:
+            self._followed = frozenset()
             return frozenset((self.wildcard,))
-        return frozenset(self.known - self.boxed.keys())
+        recent = [key for key in reversed(self._heard) if key not in self.boxed]
+        silent = sorted(self._announced - self.boxed.keys() - self._heard.keys())
+        self._followed = frozenset((recent + silent)[: self.max_followed])
+        return self._followed
 
 
 class GuardedSubscriber:
@@ -130,10 +165,17 @@ class GuardedSubscriber:
         self._thread.start()
 
     def allow(self, key: str) -> None:
-        """``key`` belongs to a known sender (a presence token): subscribe to it even while
+        """``key`` belongs to a live sender (a presence token): subscribe to it even while
         the wildcard is traded away."""
+        self._change(self._plan.announced, key)
+
+    def forget(self, key: str) -> None:
+        """``key``'s sender left (its presence token is gone): follow it no more."""
+        self._change(self._plan.gone, key)
+
+    def _change(self, update: Callable[[str], bool], key: str) -> None:
         with self._lock:
-            if self._plan.heard(key):
+            if update(key):
                 self._dirty = True
                 self._wake.notify()
 
@@ -185,8 +227,16 @@ class GuardedSubscriber:
                     log.info("%s let in again", key)
                 wanted = self._plan.wanted()
             # New subscriptions first, then the old ones go: nothing in between is lost.
+            started = time.monotonic()
             self._declare(wanted)
             self._undeclare(set(self._subscribers) - wanted)
+            if wanted != {self.wildcard}:
+                log.info(
+                    "%s: following %d keys one by one (%.2f s to subscribe)",
+                    self.wildcard,
+                    len(self._subscribers),
+                    time.monotonic() - started,
+                )
 
     def close(self) -> None:
         """Stop the thread and undeclare every subscription."""

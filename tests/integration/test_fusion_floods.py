@@ -151,6 +151,19 @@ def test_a_garbage_flood_on_its_own_key_leaves_the_fusion_its_updates(
     assert fusion.stop() == 0
 
 
+def test_a_garbage_flood_after_a_presence_flood_leaves_the_fusion_its_updates(
+    router, start_process, open_client, tmp_path
+):
+    # The soak's second garbage flood: 1,000 tokens that came and went made the fusion's
+    # shut-out declare 1,000 subscribers, one thread each, and its session stalled.
+    attack = ["put", keys.observations_key("evil"), "--count", "2000000", "--rate", "140000"]
+    attack += ["--nice", "19", "--tokens-before", keys.presence_key("observer", "fake")]
+    quiet, attacked, fusion, _ = run_attack(router, start_process, open_client, tmp_path, attack)
+    check_held(quiet, attacked)
+    assert fusion.stop() == 0
+    assert "shut out" in fusion.output, "the flood never reached the guard: a test of nothing"
+
+
 def test_large_queries_do_not_hold_the_estimator_up(router, start_process, open_client, tmp_path):
     attack = ["queries", keys.FUSION_QUERY_KEY, "--count", "100000", "--at-once", "4"]
     quiet, attacked, fusion, _ = run_attack(router, start_process, open_client, tmp_path, attack)

@@ -24,6 +24,8 @@ import zenoh
 
 from support.network import client_config
 
+TOKENS_GONE_S = 2.0  # after tokens are dropped: the fusion has seen them leave (0.5 s grace)
+
 
 def put_garbage(
     session: zenoh.Session, key: str, count: int, size: int, seconds: float, rate: float
@@ -79,6 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--at-once", type=int, default=4)
     parser.add_argument("--rate", type=float, default=0.0, help="puts a second (0: no limit)")
     parser.add_argument("--nice", type=int, default=0, help="run this much lower in priority")
+    parser.add_argument(
+        "--tokens-before",
+        metavar="PREFIX",
+        help="put only: first declare --tokens presence tokens under PREFIX for a second, "
+        "drop them and wait TOKENS_GONE_S (the presence flood that came before a flood)",
+    )
+    parser.add_argument("--tokens", type=int, default=1000)
     args = parser.parse_args(argv)
     if args.nice:  # an attacker on another machine would not take this one's CPU
         os.nice(args.nice)
@@ -86,7 +95,11 @@ def main(argv: list[str] | None = None) -> int:
         print("flood ready", flush=True)
         started = time.monotonic()
         if args.mode == "put":
-            n = put_garbage(session, args.key, args.count, args.size, args.seconds, args.rate)
+            if args.tokens_before:  # within the --seconds the attack lasts
+                declare_tokens(session, args.tokens_before, args.tokens, 1.0)
+                time.sleep(TOKENS_GONE_S)
+            seconds = args.seconds - (time.monotonic() - started)
+            n = put_garbage(session, args.key, args.count, args.size, seconds, args.rate)
         elif args.mode == "tokens":
             n = declare_tokens(session, args.key, args.count, args.seconds)
         else:

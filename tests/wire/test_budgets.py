@@ -63,8 +63,9 @@ def test_a_key_that_keeps_flooding_is_shut_out_and_let_in_again_later():
     plan.heard("a/good/x")
     assert [plan.refused("a/evil/x", 0.0) for _ in range(5)] == [None] * 4 + [2.0]
     assert plan.wanted() == {"a/good/x"}  # the wildcard traded for the honest key
-    assert plan.heard("a/late/x")  # a sensor heard (or a presence token) mid-flood
+    assert plan.announced("a/late/x")  # a sensor's presence token mid-flood
     assert plan.wanted() == {"a/good/x", "a/late/x"}
+    assert not plan.announced("a/late/x")  # already followed: nothing to change
     assert plan.expire(1.9) == [] and plan.expire(2.0) == ["a/evil/x"]
     assert plan.wanted() == {"a/*/x"}
     for _ in range(5):  # a second offence: twice the penalty, then the bound
@@ -81,3 +82,35 @@ def test_an_admission_between_refusals_keeps_a_key_in():
         plan.refused("a/bursty/x", 0.0)
         plan.heard("a/bursty/x")
     assert plan.wanted() == {"a/*/x"}
+
+
+def test_while_a_flooder_is_out_only_a_bounded_set_of_keys_is_followed_recent_first():
+    # 1,000 tokens once announced and gone must not make the next shut-out declare 1,000
+    # subscribers (one thread each in zenoh-python): the soak's second garbage flood.
+    plan = SubscriptionPlan("a/*/x", box_after=1, max_followed=8, max_heard=16)
+    for k in range(1000):
+        plan.announced(f"a/fake{k}/x")
+    for k in range(1000):
+        plan.gone(f"a/fake{k}/x")
+    for name in ("old", "mid", "new"):
+        plan.heard(f"a/{name}/x")
+    plan.refused("a/evil/x", 0.0)
+    assert plan.wanted() == {"a/old/x", "a/mid/x", "a/new/x"}
+    for k in range(20):  # live tokens that sent nothing come after the heard keys
+        plan.announced(f"a/quiet{k:02d}/x")
+    wanted = plan.wanted()
+    assert len(wanted) == 8 and {"a/old/x", "a/mid/x", "a/new/x"} <= wanted
+    for k in range(16):  # more heard keys than remembered: the oldest are forgotten
+        plan.heard(f"a/s{k:02d}/x")
+    assert plan.wanted() == {f"a/s{k:02d}/x" for k in range(8, 16)}
+
+
+def test_a_sender_that_left_is_followed_no_more():
+    plan = SubscriptionPlan("a/*/x", box_after=1)
+    plan.heard("a/good/x")
+    plan.heard("a/leaving/x")
+    plan.refused("a/evil/x", 0.0)
+    assert plan.wanted() == {"a/good/x", "a/leaving/x"}
+    assert plan.gone("a/leaving/x")  # the plan changed: drop its subscription
+    assert plan.wanted() == {"a/good/x"}
+    assert not plan.gone("a/never/x")
