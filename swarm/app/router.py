@@ -68,10 +68,11 @@ def serve(
     validate_id(router_id, "router id")
     with StopSignal(event=stop) as stopper, open_session(config) as session:
         token = declare_presence(session, ROLE, router_id)
+        lines = PresenceLines()
         watcher = PresenceWatcher(
             session,
-            on_join=lambda p: log.info("joined: %s", p),
-            on_leave=lambda p: log.info("left: %s", p),
+            on_join=lambda p: lines.log("joined", p),
+            on_leave=lambda p: lines.log("left", p),
         )
         zid = session.info.zid()
         log.info("router %s ready (%s, zid %s)", router_id, describe_config(config), zid)
@@ -84,6 +85,23 @@ def serve(
             token.undeclare()
     log.info("router %s stopped", router_id)
     return 0
+
+
+class PresenceLines:
+    """The router's join and leave lines, throttled per cause: anyone may declare 1,000
+    tokens, and a watcher callback that waits on a full log pipe stalls the router's
+    session (measured: ~1 s of latency for everyone for 7 s after 1,000 leaves)."""
+
+    def __init__(self, interval: float = 5.0, burst: int = 20):
+        from swarm.wire.rejects import LogThrottle
+
+        self._throttle = LogThrottle(interval, burst=burst)
+
+    def log(self, change: str, process: object) -> None:
+        left_out = self._throttle.allow(change)
+        if left_out is not None:
+            more = f" ({left_out} more {change} since, not logged)" if left_out else ""
+            log.info("%s: %s%s", change, process, more)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
