@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import NotFittedError
-from threadpoolctl import threadpool_limits
 
 from .accumulator import RunningMean
+from .blas import limited_blas
 from .checks import number_in, positive_int, positive_number
 from .clustering import cluster_eigenfunctions
 from .kernels import make_kernel
@@ -136,7 +136,7 @@ class OnlineCoherentSets(BaseEstimator):
 
     def partial_fit(self, snapshot, y=None) -> OnlineCoherentSets:
         """Absorb one snapshot: the reference on the first call, a later time after that."""
-        with threadpool_limits(self.blas_threads, user_api="blas"):
+        with limited_blas(self.blas_threads):
             if not hasattr(self, "solver_"):
                 self._start(snapshot)
             else:
@@ -157,7 +157,7 @@ class OnlineCoherentSets(BaseEstimator):
                 f"got {trajectory.shape[0]}"
             )
         fresh = self._fresh_copy()
-        with threadpool_limits(self.blas_threads, user_api="blas"):
+        with limited_blas(self.blas_threads):
             fresh._start(trajectory[0])
             for snapshot in trajectory[1:]:
                 fresh._update(snapshot)
@@ -250,7 +250,7 @@ class OnlineCoherentSets(BaseEstimator):
             est = cls(**params)
         except TypeError as exc:
             raise ValueError(f"estimator parameters do not fit: {exc}") from None
-        with threadpool_limits(est.blas_threads, user_api="blas"):
+        with limited_blas(est.blas_threads):
             try:
                 est._start(state["reference"], landmark_order=state["landmark_order"])
             except (TypeError, ValueError) as exc:  # a parameter of the wrong type, too

@@ -14,8 +14,8 @@ import copy
 from dataclasses import dataclass
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from estimator.blas import limited_blas
 from estimator.online import OnlineCoherentSets
 from swarm.wire.schemas import CoherentSets, SetsReply
 
@@ -43,6 +43,6 @@ class Published:
         # As the estimator's updates: spinning BLAS threads would take the other core. In
         # chunks, so that the estimator's thread gets the interpreter between them.
         model = self.model
-        with threadpool_limits(model.blas_threads, user_api="blas"):
+        with limited_blas(model.blas_threads):
             labels = [model.predict(points[i : i + CHUNK]) for i in range(0, len(points), CHUNK)]
         return SetsReply(self.sets, np.concatenate(labels) if labels else model.predict(points))
