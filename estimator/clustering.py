@@ -104,9 +104,11 @@ def kmeans_plusplus(points: np.ndarray, n_sets: int, rng: np.random.Generator) -
 
 def label_mapping(labels: np.ndarray, previous: np.ndarray, n_sets: int) -> np.ndarray:
     """``mapping[j]``: the number set j takes, that of the previous set it overlaps most
-    (one-to-one, maximising the total overlap)."""
+    (one-to-one, maximising the total overlap). ``previous`` may have had another number of
+    sets: its numbers from ``n_sets`` up are not kept (every number stays below n_sets)."""
     overlap = np.zeros((n_sets, n_sets), dtype=np.int64)
-    np.add.at(overlap, (labels, previous), 1)
+    kept = previous < n_sets
+    np.add.at(overlap, (labels[kept], previous[kept]), 1)
     rows, cols = linear_sum_assignment(overlap, maximize=True)
     mapping = np.empty(n_sets, dtype=np.intp)
     mapping[rows] = cols
@@ -119,6 +121,7 @@ def cluster_eigenfunctions(
     rng: np.random.Generator,
     *,
     previous: np.ndarray | None = None,
+    previous_sets: int | None = None,
     n_init: int = 10,
 ) -> Clustering:
     """k-means on eigenfunction values (n x k).
@@ -133,15 +136,21 @@ def cluster_eigenfunctions(
     the same one) is refined on every point and compared there (with many sets, k-means
     has near-equal optima that a subsample cannot tell apart: choosing on the subsample
     made the sets flicker). Set numbers are then matched to ``previous``.
+
+    ``previous_sets``: how many sets ``previous`` had (default ``n_sets``). When it differs
+    (the count changed) there is nothing to follow: the fresh runs alone decide, and their
+    numbers are then matched to ``previous`` as far as they go (all stay below n_sets).
     """
     n = values.shape[0]
     subsampled = n > RESTART_SAMPLE
     sample = values[rng.choice(n, RESTART_SAMPLE, replace=False)] if subsampled else values
-    restarts = n_init if previous is None else min(n_init, RESTARTS_WITH_PREVIOUS)
+    follow = previous is not None and previous_sets in (None, n_sets)
+    restarts = min(n_init, RESTARTS_WITH_PREVIOUS) if follow else n_init
     starts = [kmeans_plusplus(sample, n_sets, rng) for _ in range(restarts)]
     fresh = min((lloyd(sample, start) for start in starts), key=lambda run: run.inertia)
-    if previous is None:
-        return lloyd(values, fresh.centers) if subsampled else fresh
+    if not follow:
+        best = lloyd(values, fresh.centers) if subsampled else fresh
+        return best if previous is None else _numbered_as(best, previous, n_sets)
     best = lloyd(values, _centroids(values, previous, fresh.centers))
     # Refining the fresh run on every point costs a full Lloyd: only when it may win.
     margin = FRESH_MARGIN if subsampled else 0.0  # on every point, the better one wins
@@ -150,6 +159,10 @@ def cluster_eigenfunctions(
             fresh = lloyd(values, fresh.centers)
         if fresh.inertia < best.inertia:
             best = fresh
+    return _numbered_as(best, previous, n_sets)
+
+
+def _numbered_as(best: Clustering, previous: np.ndarray, n_sets: int) -> Clustering:
     mapping = label_mapping(best.labels, previous, n_sets)
     centers = np.empty_like(best.centers)
     centers[mapping] = best.centers

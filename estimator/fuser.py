@@ -90,7 +90,7 @@ class Fuser:
                 ids=snapshot.ids,
                 labels=est.labels_,
                 eigenvalues=est.eigenvalues_,
-                n_sets=est.n_sets,
+                n_sets=est.n_sets_,
                 n_observed=snapshot.n_observed,
                 stamp=stamp(),
                 source_stamps=snapshot.source_stamps,

@@ -16,6 +16,7 @@ from .accumulator import RunningMean
 from .checks import number_in, positive_int, positive_number
 from .clustering import cluster_eigenfunctions
 from .kernels import make_kernel
+from .set_count import AUTO, MIN_SETS, PATIENCE, HeldCount, held_count, spectral_count
 from .solvers import SOLVERS, ExactSolver, NystromSolver
 
 OPERATORS = ("online", "offline")
@@ -62,8 +63,15 @@ class OnlineCoherentSets(BaseEstimator):
 
     Parameters
     ----------
-    n_sets : number of coherent sets (k-means clusters).
-    n_eigenvectors : dominant eigenfunctions clustered; default ``n_sets``.
+    n_sets : number of coherent sets (k-means clusters), or "auto": the count is chosen
+        after every update from the spectrum, between 2 and ``max_sets``, and changes only
+        once a new count has won ``count_patience`` updates in a row (estimator/set_count.py
+        gives the criterion and its references). ``n_sets_`` is the count in force;
+        ``eigenvalues_`` then holds ``max_sets + 1`` values and the first ``n_sets_``
+        eigenfunctions are clustered.
+    max_sets, count_patience : the largest count "auto" may choose, and its hysteresis.
+    n_eigenvectors : dominant eigenfunctions clustered; default ``n_sets`` (must be left
+        unset with "auto").
     kernel : "gaussian" (exp(-|x - y|^2 / (2 sigma^2))) or "polynomial" ((x.y + coef0)^degree).
     sigma : Gaussian bandwidth.
     degree, coef0 : polynomial kernel parameters.
@@ -93,8 +101,10 @@ class OnlineCoherentSets(BaseEstimator):
 
     def __init__(
         self,
-        n_sets: int = 3,
+        n_sets: int | str = 3,
         *,
+        max_sets: int = 10,
+        count_patience: int = PATIENCE,
         n_eigenvectors: int | None = None,
         kernel: str = "gaussian",
         sigma: float = 1.0,
@@ -114,6 +124,8 @@ class OnlineCoherentSets(BaseEstimator):
         blas_threads: int | None = 1,
     ):
         self.n_sets = n_sets
+        self.max_sets = max_sets
+        self.count_patience = count_patience
         self.n_eigenvectors = n_eigenvectors
         self.kernel = kernel
         self.sigma = sigma
@@ -222,6 +234,7 @@ class OnlineCoherentSets(BaseEstimator):
             "rng_state": rng_state,
             "n_observed": getattr(self, "n_observed_", None),
             "fitted": fitted,
+            "set_count": None if self._count is None else self._count.as_list(),
         }
 
     @classmethod
@@ -274,24 +287,30 @@ class OnlineCoherentSets(BaseEstimator):
         )
         est.n_snapshots_ = state["n_snapshots"]
         est._rng = _generator(state["rng_state"])
+        if est.n_sets == AUTO and state.get("set_count") is not None:
+            est._count = HeldCount.from_list(state["set_count"], est.max_sets)
         fitted = state["fitted"]
         if fitted is not None:
             est._check_fitted_state(fitted)
             for name, attr in _FITTED.items():
                 setattr(est, attr, fitted[name].copy())
             est.n_observed_ = int(state["n_observed"] or 0)
+            est.n_sets_ = int(fitted["cluster_centers"].shape[0])
         elif state["n_snapshots"]:
             raise ValueError(f"{state['n_snapshots']} snapshots absorbed but no labels")
         return est
 
     def _check_fitted_state(self, fitted: Mapping[str, np.ndarray]) -> None:
         n = self.reference_.shape[0]
-        k = fitted["eigenvalues"].shape[0]
+        k = fitted["eigenfunctions"].shape[1] if fitted["eigenfunctions"].ndim == 2 else -1
+        n_sets = k if self.n_sets == AUTO else self.n_sets  # auto: k sets on k functions
+        if self.n_sets == AUTO and (self._count is None or self._count.current != k):
+            raise ValueError(f"{k} sets clustered but the set count state says otherwise")
         expected = {
-            "eigenvalues": (k,),
+            "eigenvalues": (self.n_eigenvectors_ if self.n_sets == AUTO else k,),
             "eigenfunctions": (n, k),
             "value_scale": (k,),
-            "cluster_centers": (self.n_sets, k),
+            "cluster_centers": (n_sets, k),
             "labels": (n,),
         }
         for name, shape in expected.items():
@@ -301,8 +320,8 @@ class OnlineCoherentSets(BaseEstimator):
         if coefficients.ndim != 2 or coefficients.shape[1] != k:
             raise ValueError(f"_coefficients has shape {coefficients.shape}")
         labels = fitted["labels"]
-        if labels.size and (labels.min() < 0 or labels.max() >= self.n_sets):
-            raise ValueError(f"labels outside [0, {self.n_sets})")
+        if labels.size and (labels.min() < 0 or labels.max() >= n_sets):
+            raise ValueError(f"labels outside [0, {n_sets})")
 
     # ------------------------------------------------------------------ internals
 
@@ -318,10 +337,21 @@ class OnlineCoherentSets(BaseEstimator):
             raise ValueError(
                 f"unknown operator {self.operator!r}; expected one of {', '.join(OPERATORS)}"
             )
-        n_sets = positive_int("n_sets", self.n_sets)
-        n_eig = positive_int(
-            "n_eigenvectors", n_sets if self.n_eigenvectors is None else self.n_eigenvectors
-        )
+        if self.n_sets == AUTO:
+            n_sets = positive_int("max_sets", self.max_sets)
+            if n_sets < MIN_SETS:
+                raise ValueError(f"max_sets must be at least {MIN_SETS}, got {n_sets}")
+            positive_int("count_patience", self.count_patience)
+            if self.n_eigenvectors is not None:
+                raise ValueError('n_eigenvectors must be left unset with n_sets="auto"')
+            n_eig = n_sets + 1  # the gap after max_sets must be seen
+        else:
+            if isinstance(self.n_sets, str):
+                raise ValueError(f'n_sets must be a positive integer or "auto", got {self.n_sets!r}')
+            n_sets = positive_int("n_sets", self.n_sets)
+            n_eig = positive_int(
+                "n_eigenvectors", n_sets if self.n_eigenvectors is None else self.n_eigenvectors
+            )
         if n_particles < n_sets:
             raise ValueError(f"{n_particles} particles are fewer than n_sets={n_sets}")
         if n_eig > n_particles:
@@ -392,6 +422,7 @@ class OnlineCoherentSets(BaseEstimator):
         self.accumulator_ = RunningMean()
         self.n_snapshots_ = 0
         self._rng = rng_kmeans
+        self._count: HeldCount | None = None
 
     def _update(self, snapshot) -> None:
         snapshot = self._as_points(snapshot, "snapshot")
@@ -412,19 +443,33 @@ class OnlineCoherentSets(BaseEstimator):
         decay = 0.0 if self.operator == "offline" else float(self.decay)
         accumulator = self.accumulator_.added(term, decay)
         pairs = self.solver_.solve(accumulator.mean, self.n_eigenvectors_)
-        scale = _value_scale(pairs.values)
-        values = pairs.values * scale
+        count, n_sets, clustered, proposed = self._count, self.n_sets, pairs, None
+        if n_sets == AUTO:
+            proposed = spectral_count(pairs.eigenvalues, self.max_sets, centred=bool(self.centre))
+            count = held_count(self._count, proposed, int(self.count_patience))
+            n_sets = count.current
+            clustered = pairs.first(n_sets)  # k sets on k eigenfunctions, as the paper
+        scale = _value_scale(clustered.values)
+        values = clustered.values * scale
         previous = getattr(self, "labels_", None)
         clustering = cluster_eigenfunctions(
-            values, self.n_sets, self._rng, previous=previous, n_init=self.n_init
+            values,
+            n_sets,
+            self._rng,
+            previous=previous,
+            previous_sets=getattr(self, "n_sets_", None),
+            n_init=self.n_init,
         )
 
         self.accumulator_ = accumulator
         self.n_snapshots_ += 1
         self.n_observed_ = int(observed.sum())
+        self._count = count
+        self.n_sets_ = int(n_sets)
+        self.proposed_n_sets_ = int(n_sets) if proposed is None else proposed
         self.eigenvalues_ = pairs.eigenvalues
         self.eigenfunctions_ = values
-        self._coefficients = pairs.coefficients
+        self._coefficients = clustered.coefficients
         self._value_scale = scale
         self.cluster_centers_ = clustering.centers
         self.labels_ = clustering.labels

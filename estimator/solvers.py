@@ -37,6 +37,10 @@ class Eigenpairs:
     values: np.ndarray
     coefficients: np.ndarray
 
+    def first(self, k: int) -> Eigenpairs:
+        """The k dominant pairs."""
+        return Eigenpairs(self.eigenvalues[:k], self.values[:, :k], self.coefficients[:, :k])
+
 
 def _regulariser(eps: float, n_used: int, scale_eps: bool) -> float:
     return eps * n_used if scale_eps else eps

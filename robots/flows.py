@@ -33,6 +33,7 @@ __all__ = [
     "DoubleGyre",
     "Flow",
     "FlowModel",
+    "MixedCells",
     "Periods",
     "SingleGyre",
     "advect",
@@ -414,6 +415,61 @@ class SingleGyre(Flow):
 
 
 _MAX_SHIFT_FRACTION: Final = (math.sqrt(2.0) - 1.0) / 2.0
+
+
+@dataclass(frozen=True)
+class MixedCells(Flow):
+    """``cells`` sealed cells in a row, each stirred inside: a flow whose number of coherent
+    sets is known by construction (``cells``), for testing how a set count is chosen.
+
+    psi = A sin(pi x) sin(pi y) + B [sin(omega t) sin(2 pi x) + cos(omega t) sin(2 pi y)]
+    sin(pi x) sin(pi y) on [0, cells] x [0, 1]. Every term vanishes where x or y is an integer,
+    so at every time the cell walls x = 1, ..., cells - 1 are streamlines: no particle ever
+    crosses them, and each cell is exactly invariant (a perfectly coherent set). Inside a cell
+    the stirring term moves the vortex's eye round a circle once per period 2 pi / omega, so
+    the closed streamlines of the steady cell (whose rings would each be an invariant set, the
+    reason a steady cellular flow has no one right count) are broken and the cell's interior
+    is mixed: no part of a cell stays apart from the rest of it. ``cells`` is then the one
+    count at which every set is coherent and none is split.
+
+    Unlike the double gyre, no separatrix moves, so there is no mixing background between
+    the cells: its answer is ``cells``, not ``cells + 1``.
+    """
+
+    cells: int = 4
+    amplitude: float = 0.25
+    stirring: float = 0.25
+    omega: float = math.pi
+
+    def __post_init__(self) -> None:
+        _require_finite(self, ("amplitude", "stirring", "omega"))
+        if isinstance(self.cells, bool) or not isinstance(self.cells, int) or self.cells < 1:
+            raise ValueError(f"cells must be a positive integer, got {self.cells!r}")
+
+    @property
+    def bounds(self) -> Bounds:
+        return ((0.0, float(self.cells)), (0.0, 1.0))
+
+    def _stream_xy(self, x: FloatArray, y: FloatArray, t: float) -> FloatArray:
+        base = np.sin(np.pi * x) * np.sin(np.pi * y)
+        stir = math.sin(self.omega * t) * np.sin(2.0 * np.pi * x) + math.cos(
+            self.omega * t
+        ) * np.sin(2.0 * np.pi * y)
+        return base * (self.amplitude + self.stirring * stir)
+
+    def _velocity_xy(self, x: FloatArray, y: FloatArray, t: float) -> tuple[FloatArray, FloatArray]:
+        sx, cx = np.sin(np.pi * x), np.cos(np.pi * x)
+        sy, cy = np.sin(np.pi * y), np.cos(np.pi * y)
+        s, c = math.sin(self.omega * t), math.cos(self.omega * t)
+        # psi = sx sy (A + B s sin 2 pi x + B c sin 2 pi y), sin 2 pi z = 2 sin pi z cos pi z
+        amp, stir = self.amplitude, self.stirring
+        inner = amp + stir * (2.0 * s * sx * cx + 2.0 * c * sy * cy)
+        d_inner_dx = stir * s * 2.0 * np.pi * np.cos(2.0 * np.pi * x)
+        d_inner_dy = stir * c * 2.0 * np.pi * np.cos(2.0 * np.pi * y)
+        base = sx * sy
+        dpsi_dx = np.pi * cx * sy * inner + base * d_inner_dx
+        dpsi_dy = np.pi * sx * cy * inner + base * d_inner_dy
+        return -dpsi_dy, dpsi_dx
 
 
 def _warp_coefficient(shift: float, length: float) -> float:

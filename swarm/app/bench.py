@@ -25,6 +25,10 @@ TARGETS: dict[str, tuple[str, str]] = {
         "swarm.app.soak",
         "full scale for minutes, random kills and restarts: survival, memory",
     ),
+    "set-count": (
+        "estimator.set_count_bench",
+        'the set count n_sets="auto" chooses over time, per flow, beside the known count',
+    ),
     "schemas": (
         "swarm.app.bench_schemas",
         "encode and decode time of every wire message, 20,000 particles and small",
