@@ -148,7 +148,7 @@ def cluster_eigenfunctions(
     restarts = min(n_init, RESTARTS_WITH_PREVIOUS) if follow else n_init
     starts = [kmeans_plusplus(sample, n_sets, rng) for _ in range(restarts)]
     fresh = min((lloyd(sample, start) for start in starts), key=lambda run: run.inertia)
-    if not follow:
+    if previous is None or not follow:
         best = lloyd(values, fresh.centers) if subsampled else fresh
         return best if previous is None else _numbered_as(best, previous, n_sets)
     best = lloyd(values, _centroids(values, previous, fresh.centers))

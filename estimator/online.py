@@ -347,7 +347,9 @@ class OnlineCoherentSets(BaseEstimator):
             n_eig = n_sets + 1  # the gap after max_sets must be seen
         else:
             if isinstance(self.n_sets, str):
-                raise ValueError(f'n_sets must be a positive integer or "auto", got {self.n_sets!r}')
+                raise ValueError(
+                    f'n_sets must be a positive integer or "auto", got {self.n_sets!r}'
+                )
             n_sets = positive_int("n_sets", self.n_sets)
             n_eig = positive_int(
                 "n_eigenvectors", n_sets if self.n_eigenvectors is None else self.n_eigenvectors
@@ -443,12 +445,14 @@ class OnlineCoherentSets(BaseEstimator):
         decay = 0.0 if self.operator == "offline" else float(self.decay)
         accumulator = self.accumulator_.added(term, decay)
         pairs = self.solver_.solve(accumulator.mean, self.n_eigenvectors_)
-        count, n_sets, clustered, proposed = self._count, self.n_sets, pairs, None
-        if n_sets == AUTO:
+        count, clustered, proposed = self._count, pairs, None
+        if self.n_sets == AUTO:
             proposed = spectral_count(pairs.eigenvalues, self.max_sets, centred=bool(self.centre))
             count = held_count(self._count, proposed, int(self.count_patience))
             n_sets = count.current
             clustered = pairs.first(n_sets)  # k sets on k eigenfunctions, as the paper
+        else:
+            n_sets = int(self.n_sets)
         scale = _value_scale(clustered.values)
         values = clustered.values * scale
         previous = getattr(self, "labels_", None)

@@ -60,8 +60,7 @@ def level_gaps(spectrum: np.ndarray, max_sets: int) -> np.ndarray:
     (the drop after the k-th eigenvalue)."""
     if spectrum.size < max_sets + 1:
         raise ValueError(
-            f"{spectrum.size} eigenvalues cannot show the gap after {max_sets}: "
-            f"need {max_sets + 1}"
+            f"{spectrum.size} eigenvalues cannot show the gap after {max_sets}: need {max_sets + 1}"
         )
     return spectrum[MIN_SETS - 1 : max_sets] - spectrum[MIN_SETS : max_sets + 1]
 

@@ -22,6 +22,7 @@ from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
 from estimator.services.fusion import FusionService
 from estimator.services.limits import add_limit_arguments, limits_from_args
+from estimator.set_count import AUTO, PATIENCE
 from estimator.solvers import SOLVERS
 from swarm.wire import keys
 from swarm.wire.budgets import SourceBudgets
@@ -40,17 +41,23 @@ log = logging.getLogger(__name__)
 
 def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
     """The estimator the flags ask for; ValueError naming the flag when one is wrong."""
-    n_sets = positive_int("--n-sets", args.n_sets)
+    n_sets = largest_count(args)
     positive_number("--sigma", args.sigma)
     positive_number("--eps", args.eps)
     n_features = positive_int("--n-features", args.n_features)
+    if args.n_sets == AUTO and n_features <= n_sets:  # the gap after --max-sets is solved
+        raise ValueError(
+            f"--n-features ({n_features}) must exceed --max-sets ({n_sets}) with --n-sets auto"
+        )
     if n_features < n_sets:
         raise ValueError(f"--n-features ({n_features}) must be at least --n-sets ({n_sets})")
     period = None
     if args.period_x is not None:
         period = (positive_number("--period-x", args.period_x), None)
     return OnlineCoherentSets(
-        n_sets=n_sets,
+        n_sets=args.n_sets,
+        max_sets=args.max_sets,
+        count_patience=args.count_patience,
         kernel=args.kernel,
         sigma=args.sigma,
         eps=args.eps,
@@ -63,10 +70,55 @@ def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
     )
 
 
+def n_sets_arg(text: str) -> int | str:
+    """--n-sets: a positive integer or "auto"."""
+    if text == AUTO:
+        return AUTO
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f'expected a positive integer or "auto", got {text!r}'
+        ) from None
+
+
+def largest_count(args: argparse.Namespace) -> int:
+    """The most sets the flags allow: --n-sets, or --max-sets with --n-sets auto (checked)."""
+    if args.n_sets == AUTO:
+        count = positive_int("--max-sets", args.max_sets)
+        if count < 2:
+            raise ValueError(f"--max-sets must be at least 2, got {count}")
+        positive_int("--count-patience", args.count_patience)
+        return count
+    return positive_int("--n-sets", args.n_sets)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="fusion", help="presence id (default: fusion)")
     est = parser.add_argument_group("estimator")
-    est.add_argument("--n-sets", type=int, default=3, help="coherent sets (default: 3)")
+    est.add_argument(
+        "--n-sets",
+        type=n_sets_arg,
+        default=3,
+        metavar="COUNT",
+        help='coherent sets, or "auto": chosen from the spectrum after every update, '
+        "between 2 and --max-sets; the sets message carries the count (default: 3)",
+    )
+    est.add_argument(
+        "--max-sets",
+        type=int,
+        default=10,
+        metavar="COUNT",
+        help="with --n-sets auto: the largest count (default: 10)",
+    )
+    est.add_argument(
+        "--count-patience",
+        type=int,
+        default=PATIENCE,
+        metavar="UPDATES",
+        help="with --n-sets auto: updates in a row a new count must win before it is "
+        f"taken (default: {PATIENCE})",
+    )
     est.add_argument("--kernel", choices=KERNELS, default="gaussian", help="(default: gaussian)")
     # Not OnlineCoherentSets()'s sigma 1.0 and eps 1e-3, neutral choices for data of any
     # scale: the service's defaults are the double gyre's of Table I (its domain is 2 x 1).
@@ -165,9 +217,11 @@ def check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--window must be >= 0, got {args.window}")
     if args.reference_patience < 1:
         raise ValueError(f"--reference-patience must be >= 1, got {args.reference_patience}")
-    if args.min_observed < max(1, args.n_sets):
+    most = largest_count(args)
+    if args.min_observed < most:
+        flag = "--max-sets" if args.n_sets == AUTO else "--n-sets"
         raise ValueError(
-            f"--min-observed ({args.min_observed}) must be at least --n-sets ({args.n_sets}): "
+            f"--min-observed ({args.min_observed}) must be at least {flag} ({most}): "
             "the estimator needs as many particles as sets"
         )
     positive_number("--status-every", args.status_every)
@@ -283,7 +337,7 @@ def serve(
         try:
             service.start()
             log.info(
-                "fusion ready (id %s, %d sets, window %d, min observed %d)",
+                "fusion ready (id %s, %s sets, window %d, min observed %d)",
                 args.id,
                 args.n_sets,
                 args.window,

@@ -688,6 +688,10 @@ def test_summarise_ms():
         (["--status-every", "0"], "--status-every"),
         (["--id", "a/b"], "--id"),
         (["--out", "/nonexistent-dir/stats.json"], "--out"),
+        (["--n-sets", "auto", "--max-sets", "1"], "--max-sets must be at least 2"),
+        (["--n-sets", "auto", "--max-sets", "12"], "--min-observed (10) must be at least"),
+        (["--n-sets", "auto", "--n-features", "10"], "must exceed --max-sets"),
+        (["--n-sets", "auto", "--count-patience", "0"], "--count-patience"),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )
@@ -697,3 +701,12 @@ def test_cli_refuses_bad_flags_before_opening_a_session(flags, message, caplog):
     with caplog.at_level(logging.ERROR, logger="estimator.services.fusion_cli"):
         assert run(parser.parse_args(flags)) == 2  # a usage error
     assert message in caplog.text
+
+
+def test_cli_n_sets_is_a_count_or_auto():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert parser.parse_args(["--n-sets", "auto"]).n_sets == "auto"
+    assert parser.parse_args(["--n-sets", "4"]).n_sets == 4
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--n-sets", "three"])

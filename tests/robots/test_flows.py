@@ -13,6 +13,7 @@ from robots.flows import (
     BickleyJet,
     DoubleGyre,
     Flow,
+    MixedCells,
     SingleGyre,
     advect,
     grid_particles,
@@ -26,6 +27,7 @@ FLOWS = {
     "bickley_jet": BickleyJet(),
     "single_gyre": SingleGyre(),
     "noisy_single_gyre": SingleGyre(relative_amplitude_error=0.1, centre_shift=(0.4, -0.3)),
+    "mixed_cells": MixedCells(cells=3),
 }
 TIMES = (0.0, 0.13, 0.6, 7.3)
 
@@ -124,6 +126,41 @@ def test_shifted_single_gyre_keeps_impermeable_walls_and_moves_its_eye() -> None
         assert np.max(np.abs(flow.velocity(wall, 0.0)[:, normal_axis])) < 1e-14
     assert flow.centre == pytest.approx((2.75, 1.1))
     assert np.max(np.abs(flow.velocity(np.array([flow.centre]), 0.0))) < 1e-14
+
+
+@pytest.mark.parametrize("t", TIMES)
+def test_mixed_cells_walls_are_streamlines_at_every_time(t: float) -> None:
+    flow = MixedCells(cells=4)
+    s = np.linspace(0.0, 1.0, 41)
+    for wall in (0.0, 1.0, 2.0, 3.0, 4.0):  # the cell walls and the ends: no normal flow
+        u = flow.velocity(np.stack((np.full_like(s, wall), s), axis=-1), t)[:, 0]
+        assert np.abs(u).max() < 1e-12
+    for wall in (0.0, 1.0):
+        v = flow.velocity(np.stack((4.0 * s, np.full_like(s, wall)), axis=-1), t)[:, 1]
+        assert np.abs(v).max() < 1e-12
+
+
+def test_mixed_cells_keep_every_particle_in_its_cell_and_mix_inside_it() -> None:
+    flow = MixedCells(cells=3)
+    x0 = uniform_particles(flow, 6000, np.random.default_rng(1))
+    end = advect(flow, x0, np.array([0.0, 20.0]))[-1]
+    assert np.array_equal(np.floor(x0[:, 0]), np.floor(end[:, 0]))
+
+    # Mixed inside: in a steady cell every ring |sin(pi x) sin(pi y)| = c is invariant; the
+    # stirring breaks them, so where a particle ends up on that scale forgets where it began.
+    def ring(p):
+        return np.abs(np.sin(np.pi * p[:, 0]) * np.sin(np.pi * p[:, 1]))
+
+    steady = advect(dataclasses.replace(flow, stirring=0.0), x0, np.array([0.0, 20.0]))[-1]
+    assert np.corrcoef(ring(x0), ring(steady))[0, 1] > 0.99
+    assert abs(np.corrcoef(ring(x0), ring(end))[0, 1]) < 0.2
+
+
+def test_mixed_cells_refuse_a_bad_count() -> None:
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="cells must be a positive integer"):
+            MixedCells(cells=bad)  # type: ignore[arg-type]
+    assert MixedCells(cells=5).bounds == ((0.0, 5.0), (0.0, 1.0))
 
 
 def test_single_gyre_peak_speed_is_a_pi_over_ly() -> None:
