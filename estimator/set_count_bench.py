@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sklearn.metrics import adjusted_rand_score
 
 from robots.flows import (
     BickleyJet,
@@ -144,6 +145,12 @@ def run_case(case: CountCase, *, max_sets: int, patience: int, seed: int) -> dic
         "final": counts[-1],
         "changes": int(np.count_nonzero(np.diff(counts))),
         "final_eigenvalues": [float(v) for v in est.eigenvalues_],
+        # The stirred cells' sets are known particle by particle: the cell each starts in.
+        "final_ari_vs_cells": float(
+            adjusted_rand_score(np.floor(trajectory[0][:, 0]).astype(int), est.labels_)
+        )
+        if isinstance(flow, MixedCells)
+        else None,
         "n_particles": int(trajectory.shape[1]),
         "params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in case.params.items()},
         "advect_s": advected,
@@ -151,8 +158,37 @@ def run_case(case: CountCase, *, max_sets: int, patience: int, seed: int) -> dic
     }
 
 
+def update_cost(n_particles: int, *, max_sets: int, patience: int, seed: int) -> dict[str, Any]:
+    """Milliseconds per update on the paper's double gyre with ``n_particles``: a fixed count
+    of 3 beside "auto" (the same snapshots, t = 0 .. 20 every 0.5)."""
+    flow = DoubleGyre()
+    x0 = uniform_particles(flow, n_particles, np.random.default_rng(seed))
+    trajectory = advect(flow, x0, np.arange(0.0, 20.01, 0.5))
+    out: dict[str, Any] = {"n_particles": n_particles}
+    for label, n_sets in (("fixed_3", 3), ("auto", AUTO)):
+        est = OnlineCoherentSets(
+            n_sets, max_sets=max_sets, count_patience=patience, random_state=seed, **_DOUBLE_GYRE
+        )
+        est.partial_fit(trajectory[0])
+        times, counts = [], []
+        for snapshot in trajectory[1:]:
+            tick = time.perf_counter()
+            est.partial_fit(snapshot)
+            times.append((time.perf_counter() - tick) * 1e3)
+            counts.append(est.n_sets_)
+        ms = np.asarray(times)
+        settled = np.asarray(counts) == counts[-1]
+        out[label] = {
+            "median_ms": float(np.median(ms)),
+            "max_ms": float(ms.max()),
+            "median_ms_once_settled": float(np.median(ms[settled])),
+            "final_n_sets": counts[-1],
+        }
+    return out
+
+
 def run_benchmark(
-    names: tuple[str, ...], *, max_sets: int, patience: int, seed: int
+    names: tuple[str, ...], *, max_sets: int, patience: int, seed: int, cost_particles: int = 0
 ) -> dict[str, Any]:
     started = time.perf_counter()
     cases = {}
@@ -173,6 +209,9 @@ def run_benchmark(
         "cases": cases,
         "recovered": [name for name, c in cases.items() if c["recovered"]],
         "not_recovered": [name for name, c in cases.items() if not c["recovered"]],
+        "update_cost": update_cost(cost_particles, max_sets=max_sets, patience=patience, seed=seed)
+        if cost_particles
+        else None,
         "elapsed_s": time.perf_counter() - started,
     }
 
@@ -242,6 +281,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="UPDATES",
         help=f"updates a new count must win in a row (default: {PATIENCE})",
     )
+    parser.add_argument(
+        "--cost-particles",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also time updates, fixed 3 sets beside auto, on the double gyre with N "
+        "particles (the fusion's scale: 20000; default: 0, not timed)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="particles, landmarks, k-means "
                         "(default: 0)")  # fmt: skip
 
@@ -249,8 +296,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.max_sets < 2 or args.patience < 1:
         raise ValueError("--max-sets must be at least 2 and --patience at least 1")
+    if args.cost_particles < 0:
+        raise ValueError(f"--cost-particles must be >= 0, got {args.cost_particles}")
     results = run_benchmark(
-        tuple(args.cases), max_sets=args.max_sets, patience=args.patience, seed=args.seed
+        tuple(args.cases),
+        max_sets=args.max_sets,
+        patience=args.patience,
+        seed=args.seed,
+        cost_particles=args.cost_particles,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, results)
@@ -262,5 +315,13 @@ def run(args: argparse.Namespace) -> int:
             f"{name:32s} truth {case['truth']:2d}  final {case['final']:2d}  settled at "
             f"{case['settled_at']}  {'recovered' if case['recovered'] else 'NOT recovered'}"
         )
+    cost = results["update_cost"]
+    if cost is not None:
+        for label in ("fixed_3", "auto"):
+            print(
+                f"update, {cost['n_particles']} particles, {label}: median "
+                f"{cost[label]['median_ms']:.0f} ms, max {cost[label]['max_ms']:.0f} ms, "
+                f"once settled {cost[label]['median_ms_once_settled']:.0f} ms"
+            )
     log.info("wrote %s (%.0f s)", args.out, results["elapsed_s"])
     return 0

@@ -422,18 +422,21 @@ class MixedCells(Flow):
     """``cells`` sealed cells in a row, each stirred inside: a flow whose number of coherent
     sets is known by construction (``cells``), for testing how a set count is chosen.
 
-    psi = A sin(pi x) sin(pi y) + B [sin(omega t) sin(2 pi x) + cos(omega t) sin(2 pi y)]
-    sin(pi x) sin(pi y) on [0, cells] x [0, 1]. Every term vanishes where x or y is an integer,
-    so at every time the cell walls x = 1, ..., cells - 1 are streamlines: no particle ever
-    crosses them, and each cell is exactly invariant (a perfectly coherent set). Inside a cell
-    the stirring term moves the vortex's eye round a circle once per period 2 pi / omega, so
-    the closed streamlines of the steady cell (whose rings would each be an invariant set, the
-    reason a steady cellular flow has no one right count) are broken and the cell's interior
-    is mixed: no part of a cell stays apart from the rest of it. ``cells`` is then the one
-    count at which every set is coherent and none is split.
+    psi = sin(pi x) sin(pi y) [A + B (sin(omega t) sin(2 pi x) + cos(omega t) sin(2 pi y))]
+    on [0, cells] x [0, 1]. psi vanishes wherever x or y is an integer, at every time, so the
+    cell walls x = 1, ..., cells - 1 are streamlines: no particle ever crosses one, and each
+    cell is exactly invariant (a perfectly coherent set). Inside a cell the stirring term
+    pushes the vortex's eye round the cell once per period 2 pi / omega, which breaks the
+    closed streamlines of the steady cell (each of whose rings would be an invariant set of
+    its own: the reason a steady cellular flow has no one right count) and mixes the cell's
+    interior: over t = 0..20 the correlation of a particle's ring |sin(pi x) sin(pi y)| at the
+    start and the end falls to 0.14 (above 0.99 with B = 0; tests/robots/test_flows.py), so
+    no part of a cell stays apart from the rest of it. ``cells`` is then the one count at
+    which every set is coherent and none could be split into coherent parts.
 
-    Unlike the double gyre, no separatrix moves, so there is no mixing background between
-    the cells: its answer is ``cells``, not ``cells + 1``.
+    Unlike the double gyre no separatrix moves, so no mixing background lies between the
+    cells: the answer is ``cells``, not ``cells + 1``. Not in the registry (FLOWS): it is a
+    test flow, not a world a scenario simulates.
     """
 
     cells: int = 4
