@@ -240,6 +240,8 @@ def encode(checkpoint: FusionCheckpoint) -> bytes:
             "rng_state": json.dumps(e["rng_state"]),  # 128-bit integers: JSON text
             "n_observed": e["n_observed"],
             "fitted": fitted,
+            # n_sets="auto" only: [count in force, count proposed, its streak].
+            "set_count": None if e.get("set_count") is None else _pack(e["set_count"]),
         },
     }
     body = msgpack.packb(state, use_bin_type=True)
@@ -372,6 +374,7 @@ def _from_state(state: object, where: object) -> FusionCheckpoint:
         raise est.fail("rng_state", "is not a map")
     reference = est.array("reference", 2)
     assert reference is not None
+    set_count = est.array("set_count", 1, optional=True)
     estimator = {
         "version": STATE_VERSION,  # the state of this file format's version
         "params": params,
@@ -386,6 +389,7 @@ def _from_state(state: object, where: object) -> FusionCheckpoint:
         "rng_state": rng_state,
         "n_observed": est.int("n_observed", optional=True),
         "fitted": fitted,
+        "set_count": None if set_count is None else set_count.tolist(),
     }
     tracked = top.array("tracked_ids", 1)
     assert tracked is not None

@@ -95,8 +95,14 @@ def refused(path, *patterns):
 
 @pytest.mark.parametrize(
     "params",
-    [{}, {"solver": "exact"}, {"decay": 0.9, "n_features": 30}, {"period": (2.0, None)}],
-    ids=["nystrom", "exact", "decay", "periodic"],
+    [
+        {},
+        {"solver": "exact"},
+        {"decay": 0.9, "n_features": 30},
+        {"period": (2.0, None)},
+        {"n_sets": "auto", "max_sets": 6, "count_patience": 2},
+    ],
+    ids=["nystrom", "exact", "decay", "periodic", "auto"],
 )
 def test_a_resumed_estimator_goes_on_exactly_as_the_original(gyre, tmp_path, params):
     original = fitted(gyre, 5, **params)
@@ -113,6 +119,7 @@ def test_a_resumed_estimator_goes_on_exactly_as_the_original(gyre, tmp_path, par
         assert np.array_equal(resumed.accumulator_.total, original.accumulator_.total)
         assert np.array_equal(resumed.eigenvalues_, original.eigenvalues_)
         assert np.array_equal(resumed.labels_, original.labels_)
+        assert resumed.n_sets_ == original.n_sets_
     assert resumed.n_snapshots_ == original.n_snapshots_
     assert resumed.get_params() == original.get_params()
 

@@ -168,10 +168,11 @@ def observe_both(left: Source, right: Source, t: float, positions: np.ndarray) -
     right.observe(t, ids[in_right], positions[in_right], FOV_RIGHT)
 
 
-def fusion_with_two_observers(start_process, open_client, router, tmp_path):
-    """A started fusion, its stats file, a session with a SetsListener, and observers
-    "left" and "right" it has heard join: (fusion, stats, session, listener, left, right)."""
-    fusion, stats_path = start_fusion(start_process, router, tmp_path)
+def fusion_with_two_observers(start_process, open_client, router, tmp_path, *args: str):
+    """A started fusion (with ``args``), its stats file, a session with a SetsListener, and
+    observers "left" and "right" it has heard join: (fusion, stats, session, listener, left,
+    right)."""
+    fusion, stats_path = start_fusion(start_process, router, tmp_path, *args)
     session = open_client(router.endpoint)
     listener = SetsListener(session)
     left = Source(open_client, router, "observer", "left")
@@ -235,6 +236,30 @@ def test_fused_sets_match_an_in_process_estimator_and_queries_answer(
     assert stats["queries"] == {"answered": 4, "refused": 1}
     assert set(stats["update_ms"]) >= {"p50", "p95", "max"}
     assert 0 < stats["update_ms"]["p50"] <= stats["update_ms"]["max"]
+
+
+def test_with_n_sets_auto_the_sets_message_carries_the_count_in_force(
+    router, open_client, start_process, tmp_path, gyre
+):
+    times, trajectory = gyre
+    fusion, stats_path, session, listener, left, right = fusion_with_two_observers(
+        start_process, open_client, router, tmp_path, "--n-sets", "auto", "--max-sets", "6"
+    )
+    direct = OnlineCoherentSets(**{**ESTIMATOR, "n_sets": "auto", "max_sets": 6})
+    direct.partial_fit(trajectory[0])
+    counts = []
+    for k, (t, positions) in enumerate(zip(times, trajectory, strict=True)):
+        observe_both(left, right, float(t), positions)
+        if k:
+            sets = listener.wait_for(lambda s, t=t: s.t == t)
+            direct.partial_fit(positions)
+            assert sets.n_sets == direct.n_sets_ and sets.labels.max() < sets.n_sets
+            assert len(sets.eigenvalues) == 7  # max_sets + 1: the gap after 6 is seen
+            counts.append(sets.n_sets)
+    assert len(set(counts)) > 1  # the count did change over the run, and the message with it
+    reply = query(session, np.random.default_rng(2).random((30, 2)) * [2.0, 1.0])
+    assert reply.labels.max() < reply.sets.n_sets
+    stop_fusion(fusion, stats_path)
 
 
 def test_the_reference_waits_for_an_observer_that_missed_the_first_time(
