@@ -23,6 +23,10 @@ eigenvalues (the constant and the core-versus-rim function) and then a near-dege
 (an angular mode the gyre shears away); a third set from the paper's k-means on three
 eigenfunctions splits the rim by angle, which the rotation mixes. No gap puts 3 there.
 
+Early in a run nothing has dispersed yet and every rho^2 is near 1: the count proposed
+then is near max_sets, and only once the flow has separated its sets does it mean anything
+(the double gyre needs about 8 of its periods; docs/estimator.md "How many sets").
+
 Cost: the count reads eigenvalues the update has already solved (max_sets + 1 of them, so
 the gap after max_sets is known): O(max_sets) per update, nothing per particle.
 
