@@ -12,6 +12,7 @@ at once; later ones stay open for the live messages that complete them).
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -35,6 +36,9 @@ class HistoryAnswer:
     errors: int = 0  # reply errors ("history truncated", a refused query)
 
 
+QUERY_MARGIN_S = 2.0  # after a query's timeout, how long its end may take to be heard
+
+
 def fetch_history(
     session: Any,
     after: float,
@@ -47,16 +51,29 @@ def fetch_history(
     import zenoh
 
     answer = HistoryAnswer()
+    # Every role asked at once (one silent role costs one timeout, not one each), its
+    # replies collected by a callback: a reply channel per query that nobody drains while
+    # another query's replies are read would fill and stall the session.
+    asked = []
     for role in roles.sources():
         source = role.source
         assert source is not None
-        replies = session.get(
+        replies: list[Any] = []
+        done = threading.Event()
+        session.get(
             f"{source.history.wildcard()}?{AFTER_PARAMETER}={after!r}",
+            zenoh.handlers.Callback(replies.append, done.set),
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout,
         )
-        for reply in replies:
+        asked.append((role, source, replies, done))
+    for role, source, replies, done in asked:
+        if not done.wait(timeout + QUERY_MARGIN_S):
+            log.warning(
+                "history of %s: no end of replies %g s after its timeout", role.name, QUERY_MARGIN_S
+            )
+        for reply in list(replies):
             ok = reply.ok
             if ok is None:
                 text = bytes(reply.err.payload.to_bytes()).decode("utf-8", "replace")
