@@ -240,10 +240,10 @@ def encode(checkpoint: FusionCheckpoint) -> bytes:
             "rng_state": json.dumps(e["rng_state"]),  # 128-bit integers: JSON text
             "n_observed": e["n_observed"],
             "fitted": fitted,
-            # n_sets="auto" only: [count in force, count proposed, its streak].
-            "set_count": None if e.get("set_count") is None else _pack(e["set_count"]),
         },
     }
+    if e.get("set_count") is not None:  # n_sets="auto" only: [in force, proposed, streak]
+        state["estimator"]["set_count"] = _pack(e["set_count"])  # absent otherwise, as in v1
     body = msgpack.packb(state, use_bin_type=True)
     header = _HEADER.pack(MAGIC, FORMAT_VERSION, len(body), hashlib.sha256(body).digest())
     return header + body
@@ -257,8 +257,10 @@ class _Fields:
             raise CheckpointError(where, f"{name} is not a map")
         self.obj, self.where, self.name = obj, where, name
 
-    def _get(self, key: str) -> Any:
+    def _get(self, key: str, optional: bool = False) -> Any:
         if key not in self.obj:
+            if optional:  # a field added later: a file written before it lacks it
+                return None
             raise CheckpointError(self.where, f"field {self.name}.{key} is missing")
         return self.obj[key]
 
@@ -266,7 +268,7 @@ class _Fields:
         return CheckpointError(self.where, f"field {self.name}.{key} {problem}")
 
     def int(self, key: str, optional: bool = False) -> int | None:
-        value = self._get(key)
+        value = self._get(key, optional)
         if value is None and optional:
             return None
         if type(value) is not int or value < 0:
@@ -288,13 +290,13 @@ class _Fields:
         return value
 
     def map(self, key: str, optional: bool = False) -> _Fields | None:
-        value = self._get(key)
+        value = self._get(key, optional)
         if value is None and optional:
             return None
         return _Fields(value, self.where, f"{self.name}.{key}")
 
     def array(self, key: str, ndim: int, optional: bool = False) -> np.ndarray | None:
-        value = self._get(key)
+        value = self._get(key, optional)
         if value is None and optional:
             return None
         if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
