@@ -95,6 +95,7 @@ class Fuser:
                 stamp=stamp(),
                 source_stamps=snapshot.source_stamps,
                 positions=snapshot.positions,
+                confidence=est.confidence_.astype(np.float32),
             )
             self._latest = sets
             self._published = Published.of(sets, est)
@@ -124,9 +125,10 @@ class Fuser:
             self._published = Published.of(checkpoint.latest, estimator)
             self.fused = checkpoint.fused
 
-    def query(self, points: np.ndarray | None) -> SetsReply:
-        """The latest sets, and the labels of ``points`` if given (and there are sets)."""
-        return self._published.answer(points)
+    def query(self, points: np.ndarray | None, probabilities: bool = False) -> SetsReply:
+        """The latest sets, and the labels of ``points`` if given (and there are sets), with
+        their probabilities of every set if asked."""
+        return self._published.answer(points, probabilities)
 
     def update_summary(self) -> dict[str, float | int | None]:
         with self._lock:

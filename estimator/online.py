@@ -15,6 +15,7 @@ from .accumulator import RunningMean
 from .blas import limited_blas
 from .checks import number_in, positive_int, positive_number
 from .clustering import cluster_eigenfunctions
+from .confidence import centre_scores, membership_confidence, soft_assignment
 from .kernels import make_kernel
 from .set_count import AUTO, MIN_SETS, PATIENCE, HeldCount, held_count, spectral_count
 from .solvers import SOLVERS, ExactSolver, NystromSolver
@@ -48,7 +49,8 @@ class OnlineCoherentSets(BaseEstimator):
         M_t = (G_XX + n eps I)^-1 [ mean_i (G_YiYi + n eps I)^-1 G_YiYi ] G_XX
 
     and clusters the dominant eigenfunctions with k-means: ``labels_[j]`` is the coherent
-    set of particle j. With ``operator="offline"`` the mean holds only the latest snapshot
+    set of particle j, and ``confidence_[j]`` in [0, 1] how clearly it belongs there (its
+    soft assignment to the centres, estimator.confidence; ``predict_proba`` at any point). With ``operator="offline"`` the mean holds only the latest snapshot
     (the paper's offline operator at the lag of that snapshot).
 
     Missing data: a row of a later snapshot that holds a NaN means that particle was not
@@ -183,8 +185,15 @@ class OnlineCoherentSets(BaseEstimator):
         if not np.isfinite(points).all():
             raise ValueError("points must be finite (no NaN or inf)")
         values = self.transform(points)
-        distances = ((values[:, None, :] - self.cluster_centers_[None]) ** 2).sum(axis=2)
-        return distances.argmin(axis=1)
+        return centre_scores(values, self.cluster_centers_).argmin(axis=1)
+
+    def predict_proba(self, points) -> np.ndarray:
+        """(n_points, n_sets) probability of each set at positions at the reference time;
+        rows sum to 1 and their argmax is ``predict`` (estimator.confidence)."""
+        points = self._as_points(points, "points")
+        if not np.isfinite(points).all():
+            raise ValueError("points must be finite (no NaN or inf)")
+        return soft_assignment(self.transform(points), self.cluster_centers_)
 
     def transform(self, points) -> np.ndarray:
         """Values of the dominant eigenfunctions (as clustered) at positions at the
@@ -296,6 +305,7 @@ class OnlineCoherentSets(BaseEstimator):
                 setattr(est, attr, fitted[name].copy())
             est.n_observed_ = int(state["n_observed"] or 0)
             est.n_sets_ = int(fitted["cluster_centers"].shape[0])
+            est.confidence_ = membership_confidence(est.eigenfunctions_, est.cluster_centers_)
         elif state["n_snapshots"]:
             raise ValueError(f"{state['n_snapshots']} snapshots absorbed but no labels")
         return est
@@ -477,6 +487,7 @@ class OnlineCoherentSets(BaseEstimator):
         self._value_scale = scale
         self.cluster_centers_ = clustering.centers
         self.labels_ = clustering.labels
+        self.confidence_ = membership_confidence(values, clustering.centers)
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "labels_"):

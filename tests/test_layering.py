@@ -32,6 +32,7 @@ ESTIMATOR_CORE = (
     "estimator.solvers",
     "estimator.kernels",
     "estimator.clustering",
+    "estimator.confidence",
     "estimator.accumulator",
     "estimator.checks",
 )

@@ -590,7 +590,7 @@ class FusionService:
         data = b"" if payload is None else payload.to_bytes()
         try:
             request = SetsQuery.from_bytes(data) if data else SetsQuery()
-            reply = self.fuser.query(request.points)
+            reply = self.fuser.query(request.points, request.probabilities)
         except (SchemaError, ValueError) as exc:
             with self._lock:
                 self._counts["queries_refused"] += 1

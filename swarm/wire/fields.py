@@ -25,6 +25,7 @@ from swarm.wire import keys
 
 INT64_MAX = 2**63 - 1
 F8 = np.dtype("<f8")
+F4 = np.dtype("<f4")
 I8 = np.dtype("<i8")
 
 Cap = Callable[[], int]
@@ -240,6 +241,22 @@ class SourceStamps(Kind):
         return dict(value)
 
 
+class Flag(Kind):
+    """A bool; written as no key when False, so a map without it (an older producer's)
+    reads as False."""
+
+    def check(self, name: str, value: Any) -> bool:
+        if not isinstance(value, _BOOLS):
+            raise SchemaError(name, f"expected true or false, got {type(value).__name__}")
+        return bool(value)
+
+    def encode(self, value: bool) -> Any:
+        return True if value else OMIT
+
+    def absent(self, name: str) -> bool:
+        return False
+
+
 class OrNone(Kind):
     """``kind``, or None: nil on the wire, or no key (a producer that never sets it). With
     ``omit``, None is written as no key instead of nil."""
@@ -397,6 +414,36 @@ class Packed(Array):
         return self._checked(name, arr)
 
 
+class PackedRows(Array):
+    """A packed (n, m) array whose column count m (at most ``columns``) is the record's to
+    check against its other fields (a rule): one row per point, one column per set."""
+
+    def __init__(
+        self, dtype: np.dtype, *, cap: Cap, columns: Cap, checks: Sequence[ArrayCheck] = ()
+    ):
+        super().__init__(dtype, (), cap=cap, checks=checks)
+        self.columns = columns
+
+    def check(self, name: str, value: Any) -> np.ndarray:
+        shape = np.shape(value)
+        if len(shape) != 2:
+            raise SchemaError(name, f"expected shape (n, m), got {shape}")
+        self._check_columns(name, shape[1])
+        return self._checked(name, as_array(name, value, self.dtype, (shape[1],), self.cap()))
+
+    def encode(self, value: np.ndarray) -> dict[str, Any]:
+        return pack_array(value)
+
+    def decode(self, name: str, raw: Any) -> np.ndarray:
+        arr = unpack_array(name, raw, self.dtype, 2, self.cap())
+        self._check_columns(name, arr.shape[1])
+        return self._checked(name, arr)
+
+    def _check_columns(self, name: str, columns: int) -> None:
+        if columns > self.columns():
+            raise SchemaError(name, f"holds {columns} columns, at most {self.columns()}")
+
+
 class PlainList(Array):
     """A public array of one axis, sent as a plain msgpack list any client reads."""
 
@@ -436,6 +483,12 @@ class PlainPoints(Array):
 def finite(name: str, arr: np.ndarray) -> None:
     if not np.isfinite(arr).all():
         raise SchemaError(name, "must be finite (no NaN or inf)")
+
+
+def unit_interval(name: str, arr: np.ndarray) -> None:
+    """Every value in [0, 1] (NaN is not)."""
+    if arr.size and not ((arr >= 0.0) & (arr <= 1.0)).all():
+        raise SchemaError(name, "must be in [0, 1] (no NaN)")
 
 
 def finite_or_nan_rows(name: str, arr: np.ndarray) -> None:

@@ -24,6 +24,7 @@ import msgpack
 import numpy as np
 
 from swarm.wire.fields import (
+    F4,
     F8,
     I8,
     Cap,
@@ -31,10 +32,12 @@ from swarm.wire.fields import (
     Id,
     Int,
     Integer,
+    Flag,
     Nested,
     OneOf,
     OrNone,
     Packed,
+    PackedRows,
     PlainList,
     PlainPoints,
     Record,
@@ -52,6 +55,7 @@ from swarm.wire.fields import (
     pack_array,
     particle_ids,
     short,
+    unit_interval,
     wire,
 )
 from swarm.wire.fields import INT64_MAX as INT64_MAX  # exported here, as before
@@ -83,6 +87,8 @@ _MAX_STR = 4096
 _MAX_MAP = max(MAX_SOURCES, 64)
 _MAX_ARRAY = max(MAX_PARTICLES, MAX_QUERY_POINTS)
 _MAX_BIN = max(MAX_PARTICLES, MAX_QUERY_POINTS) * 2 * 8
+MAX_PROBABILITIES = _MAX_BIN // 4
+"""Values (points x sets) of one reply's float32 probabilities: one packed field's bytes."""
 
 _pack_array = pack_array  # the fuzz tests build packed arrays with it
 
@@ -331,6 +337,9 @@ class CoherentSets(Message):
     ("observer/<id>", "glider/<id>") to the latest publication stamp fused, so a
     consumer can measure end-to-end latency. ``positions`` (optional, packed (n, 2)
     float64) are the latest fused positions, a NaN row where a particle's is not known.
+    ``confidence`` (optional, packed (n,) float32 in [0, 1]) is how clearly each particle
+    belongs to its set (OnlineCoherentSets.confidence_); clients that do not know it
+    ignore it, and a message without it decodes with None.
     """
 
     KIND: ClassVar[str] = "coherent_sets"
@@ -339,6 +348,7 @@ class CoherentSets(Message):
         _labels_below("labels"),
         _count_within("n_observed"),
         _same_rows("positions"),
+        _same_rows("confidence"),
     )
 
     t: float = wire(_TIME)
@@ -358,6 +368,10 @@ class CoherentSets(Message):
         ),
         default=None,
     )
+    confidence: np.ndarray | None = wire(  # (n,) float32 in [0, 1]
+        OrNone(Packed(F4, cap=lambda: MAX_PARTICLES, checks=(unit_interval,)), omit=True),
+        default=None,
+    )
 
     def labels_by_id(self) -> dict[int, int]:
         """``{particle id: label}``, for consumers that look particles up by id."""
@@ -368,8 +382,9 @@ class CoherentSets(Message):
 class SetsQuery(Message):
     """A query to ``fleet/fusion/query``: the latest sets, plus labels at ``points``.
 
-    The label of a point is the set its nearest fused particle belongs to (the fusion
-    service's ``predict``).
+    The label of a point is the set of the nearest k-means centre of its eigenfunction
+    values (the fusion service's ``predict``). With ``probabilities`` the reply holds each
+    point's probability of every set too (``predict_proba``).
     """
 
     KIND: ClassVar[str] = "sets_query"
@@ -377,6 +392,7 @@ class SetsQuery(Message):
     points: np.ndarray | None = wire(  # (m, 2) float64, finite
         OrNone(_packed_points(lambda: MAX_QUERY_POINTS)), default=None
     )
+    probabilities: bool = wire(Flag(), default=False)  # no key when False
 
 
 def _labels_fit_sets(reply: SetsReply, where: str) -> None:
@@ -387,20 +403,58 @@ def _labels_fit_sets(reply: SetsReply, where: str) -> None:
     _check_labels(f"{where}.labels", reply.labels, reply.sets.n_sets)
 
 
+PROBABILITY_SUM_TOLERANCE = 1e-4  # float32 rows of up to MAX_SETS values
+
+
+def _probabilities_fit_labels(reply: SetsReply, where: str) -> None:
+    """One row per label, one column per set, each row summing to 1."""
+    proba = reply.probabilities
+    if proba is None:
+        return
+    name = f"{where}.probabilities"
+    if reply.labels is None or reply.sets is None:
+        raise SchemaError(name, "probabilities need labels")
+    expected = (reply.labels.shape[0], reply.sets.n_sets)
+    if proba.shape != expected:
+        raise SchemaError(name, f"has shape {proba.shape}, expected {expected}")
+    if proba.size > MAX_PROBABILITIES:
+        raise SchemaError(
+            name, f"{proba.size} values (points x sets), at most {MAX_PROBABILITIES}"
+        )
+    if proba.size and np.abs(proba.sum(axis=1, dtype=np.float64) - 1.0).max() > (
+        PROBABILITY_SUM_TOLERANCE
+    ):
+        raise SchemaError(name, "rows must sum to 1")
+
+
 @dataclass(frozen=True, eq=False)
 class SetsReply(Message):
     """The fusion queryable's reply: the latest sets, and labels at the query's points.
 
     ``sets`` is None while the service has no coherent sets yet; ``labels`` is present
-    exactly when the query had points and there are sets (one label per point).
+    exactly when the query had points and there are sets (one label per point);
+    ``probabilities`` (packed (m, n_sets) float32, rows summing to 1) when the query asked
+    for them too.
     """
 
     KIND: ClassVar[str] = "sets_reply"
-    RULES: ClassVar[tuple[Rule, ...]] = (_labels_fit_sets,)
+    RULES: ClassVar[tuple[Rule, ...]] = (_labels_fit_sets, _probabilities_fit_labels)
 
     sets: CoherentSets | None = wire(OrNone(Nested(CoherentSets)))
     labels: np.ndarray | None = wire(  # (m,) int64 in [0, sets.n_sets)
         OrNone(Packed(I8, cap=lambda: MAX_QUERY_POINTS)), default=None
+    )
+    probabilities: np.ndarray | None = wire(  # (m, sets.n_sets) float32 in [0, 1]
+        OrNone(
+            PackedRows(
+                F4,
+                cap=lambda: MAX_QUERY_POINTS,
+                columns=lambda: MAX_SETS,
+                checks=(unit_interval,),
+            ),
+            omit=True,
+        ),
+        default=None,
     )
 
 
