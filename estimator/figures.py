@@ -219,3 +219,62 @@ def table1_figure(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def calibration_figure(
+    report: Mapping,
+    names: Sequence[str],
+    path: Path,
+    *,
+    titles: Mapping[str, str] | None = None,
+    chosen: str,
+) -> None:
+    """`swarm bench confidence`: per flow, the fraction of particles whose label disagrees
+    with the truth in each confidence decile, for every measure (the chosen one thick, its
+    second-half curve dashed). Measures take the palette's colours in a fixed order."""
+    plt = _pyplot()
+    titles = titles or {}
+    columns = min(len(names), 2)
+    rows = -(-len(names) // columns)
+    fig, axes = plt.subplots(
+        rows, columns, figsize=(5.2 * columns, 3.6 * rows), squeeze=False, layout="constrained"
+    )
+    deciles = None
+    for ax, name in zip(axes.flat, names, strict=False):
+        windows = report[name]
+        measures = [m for m in windows["scored"] if m != "snapshots"]
+        for i, measure in enumerate(measures):
+            disagreement = 100 * np.array(windows["scored"][measure]["disagreement"])
+            deciles = np.arange(1, disagreement.size + 1)
+            thick = measure == chosen
+            ax.plot(
+                deciles,
+                disagreement,
+                "-o",
+                color=set_colour(i),
+                lw=2.2 if thick else 1.0,
+                ms=4 if thick else 2.5,
+                label=f"{measure} (AUC {windows['scored'][measure]['auc']})",
+            )
+            if thick and "second_half" in windows:
+                late = 100 * np.array(windows["second_half"][measure]["disagreement"])
+                ax.plot(
+                    deciles, late, "--", color=set_colour(i), lw=1.4, label=f"{measure}, 2nd half"
+                )
+        ax.set_title(titles.get(name, name), fontsize=9)
+        ax.set_xlabel("confidence decile (1 = least sure)", fontsize=8)
+        ax.set_ylabel("labels disagreeing with the truth (%)", fontsize=8)
+        if deciles is not None:
+            ax.set_xticks(deciles)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6, loc="upper right")
+    for ax in list(axes.flat)[len(names) :]:
+        ax.set_visible(False)
+    fig.suptitle(
+        "membership confidence: disagreement with the truth per decile, snapshots after the "
+        "burn-in pooled",
+        fontsize=9,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -50,8 +50,9 @@ class OnlineCoherentSets(BaseEstimator):
 
     and clusters the dominant eigenfunctions with k-means: ``labels_[j]`` is the coherent
     set of particle j, and ``confidence_[j]`` in [0, 1] how clearly it belongs there (its
-    soft assignment to the centres, estimator.confidence; ``predict_proba`` at any point). With ``operator="offline"`` the mean holds only the latest snapshot
-    (the paper's offline operator at the lag of that snapshot).
+    soft assignment to the centres, estimator.confidence; ``predict_proba`` at any point).
+    With ``operator="offline"`` the mean holds only the latest snapshot (the paper's offline
+    operator at the lag of that snapshot).
 
     Missing data: a row of a later snapshot that holds a NaN means that particle was not
     observed then. That snapshot's inner factor is computed from the observed particles

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from robots.flows import BickleyJet, DoubleGyre, Flow, advect, grid_particles, uniform_particles
+from robots.flows import FLOWS, BickleyJet, Flow, advect, grid_particles, uniform_particles
 
 from .clustering import cluster_eigenfunctions
 from .online import OnlineCoherentSets
@@ -111,9 +111,11 @@ class Case:
     truth_boxes: int = 3000  # Ulam truths: about this many square boxes over the domain
     truth_samples: int = 3  # Ulam truths: a truth_samples x truth_samples sub-grid per box
     seed: int = 0
+    model: str | None = None  # the flow of robots.flows.FLOWS; None: the one called ``name``
+    flow_params: tuple[tuple[str, float], ...] = ()  # its parameters other than the defaults
 
     def flow(self) -> Flow:
-        return DoubleGyre() if self.name == "double_gyre" else BickleyJet()
+        return FLOWS[self.model or self.name].make(**dict(self.flow_params))
 
     def initial_positions(self, flow: Flow) -> np.ndarray:
         kind, *sizes = self.particles.split(":")
@@ -254,6 +256,21 @@ class CaseResult:
         return self.truths[self.main_truth]
 
 
+def advected(case: Case, flow: Flow | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The case's snapshot times (0..horizon every dt) and its particles advected over them,
+    (snapshots, n, 2)."""
+    flow = case.flow() if flow is None else flow
+    times = np.linspace(0.0, case.horizon, round(case.horizon / case.dt) + 1)
+    return times, advect(flow, case.initial_positions(flow), times)
+
+
+def offline_truth(case: Case, trajectory: np.ndarray) -> np.ndarray:
+    """The default truth: the offline operator at the true lag (the first and last
+    snapshots), ``truth_restarts`` k-means restarts."""
+    estimator = case.estimator("offline", n_init=case.truth_restarts)
+    return estimator.fit(trajectory[[0, -1]]).labels_
+
+
 def run_case(case: Case, *, progress: bool = True) -> CaseResult:
     """Advect, run both operators over every snapshot, compute the truths, and score every
     operator's labels at every snapshot against every truth."""
@@ -263,15 +280,13 @@ def run_case(case: Case, *, progress: bool = True) -> CaseResult:
     flow = case.flow()
     if case.truth == "stream_function_cells" and not isinstance(flow, BickleyJet):
         raise ValueError("the stream_function_cells truth exists for the Bickley jet only")
-    n_steps = round(case.horizon / case.dt)
-    times = np.linspace(0.0, case.horizon, n_steps + 1)
-    trajectory = advect(flow, case.initial_positions(flow), times)
+    times, trajectory = advected(case, flow)
+    n_steps = len(times) - 1
     result = CaseResult(times=times[1:], reference=trajectory[0], main_truth=case.truth)
     rng = np.random.default_rng(case.seed)
 
     clock = time.perf_counter()
-    offline_truth = case.estimator("offline", n_init=case.truth_restarts)
-    result.truths["offline_final_lag"] = offline_truth.fit(trajectory[[0, -1]]).labels_
+    result.truths["offline_final_lag"] = offline_truth(case, trajectory)
     result.truth_seconds["offline_final_lag"] = time.perf_counter() - clock
 
     # "Late in the run" for the figure: three quarters of the horizon.

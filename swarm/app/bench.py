@@ -17,6 +17,10 @@ TARGETS: dict[str, tuple[str, str]] = {
         "estimator.benchmark",
         "Nystrom vs exact vs deeptime KernelCCA (time, memory, agreement); the paper's scale",
     ),
+    "confidence": (
+        "estimator.calibration",
+        "membership confidence: disagreement with the truth per confidence decile",
+    ),
     "swarm": (
         "swarm.app.bench_swarm",
         "the whole swarm as processes: latency, traffic, memory, backlog",

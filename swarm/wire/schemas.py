@@ -28,11 +28,11 @@ from swarm.wire.fields import (
     F8,
     I8,
     Cap,
+    Flag,
     Float,
     Id,
     Int,
     Integer,
-    Flag,
     Nested,
     OneOf,
     OrNone,
@@ -418,9 +418,7 @@ def _probabilities_fit_labels(reply: SetsReply, where: str) -> None:
     if proba.shape != expected:
         raise SchemaError(name, f"has shape {proba.shape}, expected {expected}")
     if proba.size > MAX_PROBABILITIES:
-        raise SchemaError(
-            name, f"{proba.size} values (points x sets), at most {MAX_PROBABILITIES}"
-        )
+        raise SchemaError(name, f"{proba.size} values (points x sets), at most {MAX_PROBABILITIES}")
     if proba.size and np.abs(proba.sum(axis=1, dtype=np.float64) - 1.0).max() > (
         PROBABILITY_SUM_TOLERANCE
     ):

@@ -652,6 +652,11 @@ def test_fuser_matches_an_estimator_fed_the_same_snapshots(gyre_batches):
     reply = fuser.query(points)
     assert reply.sets is last
     np.testing.assert_array_equal(reply.labels, direct.predict(points))
+    assert reply.probabilities is None
+    np.testing.assert_array_equal(last.confidence, direct.confidence_.astype(np.float32))
+    asked = fuser.query(points, probabilities=True)
+    np.testing.assert_allclose(asked.probabilities, direct.predict_proba(points), atol=1e-6)
+    np.testing.assert_array_equal(asked.labels, reply.labels)
     assert fuser.query(None).labels is None
     # Round trip through the wire format: what the service publishes decodes.
     assert schemas.CoherentSets.from_bytes(last.to_bytes()) == last
