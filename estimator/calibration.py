@@ -1,12 +1,13 @@
 """`swarm bench confidence`: is the membership confidence calibrated?
 
 On each flow, the online estimator runs over every snapshot as in `swarm table1` (the same
-cases, the same truth: the offline operator at the true lag). At every scored snapshot each
-particle has a confidence and a label; its label disagrees with the truth when it differs
-from the truth set its own set is matched to (Hungarian, on the overlap). Particles of every
-scored snapshot are pooled and cut into ten confidence deciles; the table gives the fraction
-that disagrees in each, and the ROC AUC of 1 - confidence as a predictor of disagreement.
-Confidence is calibrated here when that fraction falls from the lowest decile to the highest.
+cases). At every scored snapshot each particle has a confidence and a label; its label
+disagrees with a truth when it differs from the truth set its own set is matched to
+(Hungarian, on the overlap). Two truths (``TRUTHS``): table1's, the offline operator at the
+true lag, and where the particle ends up, the estimator's own sets after the last snapshot.
+Particles of every scored snapshot are pooled and cut into ten confidence deciles; the table
+gives the fraction that disagrees in each, and the ROC AUC of 1 - confidence as a predictor
+of disagreement. Confidence is calibrated when that fraction falls from decile to decile.
 Measured beside it: the alternatives of estimator.confidence and the label's persistence over
 the last snapshots. The tank gyre and the classic double gyre were not used to choose.
 """
@@ -29,7 +30,7 @@ from tqdm import tqdm
 
 from .clustering import label_mapping
 from .confidence import ALTERNATIVES, TEMPERATURE, label_persistence, membership_confidence
-from .table1 import FLOW_TITLES, FULL_CASES, Case, advected, offline_truth, quick_case
+from .table1 import FLOW_TITLES, FULL_CASES, Case, advected, offline_truth, quick_case, scores
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,11 @@ PERSISTENCE_SNAPSHOTS = 10  # the label's persistence over this many snapshots
 DECILES = 10
 # Which snapshots are pooled: table1's scored ones (after its burn-in), and the second half.
 WINDOWS = {"scored": None, "second_half": 0.5}
+TRUTHS = {
+    "offline_final_lag": "the offline operator at the true lag (swarm table1's truth)",
+    "online_final": "the online estimator's own sets after the last snapshot: where the "
+    "particle ends up",
+}
 
 # Flows not used to choose the confidence: the tank's steady single gyre (as deploy/tank.toml
 # computes its sets) and the classic double gyre of Shadden et al. 2005 (A 0.1, eps 0.1,
@@ -84,7 +90,7 @@ class Pooled:
 
     times: list[float]
     confidence: dict[str, list[np.ndarray]]
-    disagrees: list[np.ndarray]
+    disagrees: dict[str, list[np.ndarray]]  # truth -> per snapshot
     confidence_ms: list[float]
 
 
@@ -103,7 +109,8 @@ def run_case(
     estimator = case.estimator("online")
     estimator.partial_fit(trajectory[0])
     first = case.burn_in * case.horizon - 1e-9
-    pooled = Pooled([], {}, [], [])
+    pooled = Pooled([], {}, {name: [] for name in TRUTHS}, [])
+    scored_labels = []
     history: deque[np.ndarray] = deque(maxlen=PERSISTENCE_SNAPSHOTS)
     steps = tqdm(trajectory[1:], desc=case.name, disable=not progress, leave=False)
     for t, snapshot in zip(times[1:], steps, strict=True):
@@ -127,11 +134,17 @@ def run_case(
         measures[PERSISTENCE] = label_persistence(np.array(history), labels)
         for name, value in measures.items():
             pooled.confidence.setdefault(name, []).append(value.astype(np.float32))
-        pooled.disagrees.append(disagreement(labels, truth, case.n_sets))
+        pooled.disagrees["offline_final_lag"].append(disagreement(labels, truth, case.n_sets))
+        scored_labels.append(labels)
         pooled.times.append(float(t))
+    final = estimator.labels_
+    pooled.disagrees["online_final"] = [
+        disagreement(labels, final, case.n_sets) for labels in scored_labels
+    ]
     info = {
         "particles": int(trajectory.shape[1]),
         "snapshots": len(times) - 1,
+        "final_ari_against_offline_truth": round(scores(truth, final)[0], 4),
         "seconds": round(time.perf_counter() - started, 1),
     }
     return pooled, info
@@ -161,42 +174,55 @@ def decile_table(confidence: np.ndarray, disagrees: np.ndarray, rng: np.random.G
 
 
 def summarise(case: Case, pooled: Pooled) -> dict:
-    """Per window and measure, the decile table of the pooled snapshots."""
+    """Per truth, window and measure, the decile table of the pooled snapshots."""
     times = np.array(pooled.times)
     out: dict = {}
-    for window, start in WINDOWS.items():
-        keep = times >= (case.burn_in if start is None else start) * case.horizon - 1e-9
-        if not keep.any():
-            continue
-        disagrees = np.concatenate([d for d, k in zip(pooled.disagrees, keep, strict=True) if k])
-        out[window] = {}
-        for name, values in pooled.confidence.items():
-            rng = np.random.default_rng(case.seed)  # the same tie-breaking for every measure
-            pooled_values = np.concatenate([v for v, k in zip(values, keep, strict=True) if k])
-            out[window][name] = decile_table(pooled_values, disagrees, rng)
-        out[window]["snapshots"] = int(keep.sum())
+    for truth, per_snapshot in pooled.disagrees.items():
+        out[truth] = {}
+        for window, start in WINDOWS.items():
+            keep = times >= (case.burn_in if start is None else start) * case.horizon - 1e-9
+            if not keep.any():
+                continue
+            disagrees = np.concatenate([d for d, k in zip(per_snapshot, keep, strict=True) if k])
+            tables: dict = {"snapshots": int(keep.sum())}
+            for name, values in pooled.confidence.items():
+                rng = np.random.default_rng(case.seed)  # the same ties for every measure
+                kept = np.concatenate([v for v, k in zip(values, keep, strict=True) if k])
+                tables[name] = decile_table(kept, disagrees, rng)
+            out[truth][window] = tables
     return out
 
 
-def markdown(report: dict, names: tuple[str, ...], window: str = "scored") -> str:
-    """The table of one window: disagreement (%) per confidence decile, lowest first."""
+def markdown(
+    report: dict,
+    names: tuple[str, ...],
+    rows: tuple[tuple[str, str, str], ...],
+) -> str:
+    """Disagreement (%) per confidence decile, lowest first: one row per (flow, truth,
+    window, measure) of ``rows`` ((truth, window, measure); "*" for every measure)."""
     head = " | ".join(f"d{j + 1}" for j in range(DECILES))
     lines = [
-        f"| flow | confidence | {head} | AUC | d1 / d10 |",
-        "|---|---|" + "---:|" * (DECILES + 2),
+        f"| flow | truth | pooled | confidence | {head} | AUC | d1 / d10 |",
+        "|---|---|---|---|" + "---:|" * (DECILES + 2),
     ]
     for name in names:
-        for measure, table in report[name][window].items():
-            if measure == "snapshots":
-                continue
-            cells = " | ".join(f"{100 * x:.1f}" for x in table["disagreement"])
-            ratio = table["lowest_over_highest"]
-            auc = "-" if table["auc"] is None else f"{table['auc']:.3f}"
-            lines.append(
-                f"| {TITLES.get(name, name)} | {measure} | {cells} | {auc} | "
-                f"{'inf' if ratio is None else f'{ratio:g}'} |"
-            )
+        for truth, window, wanted in rows:
+            tables = report[name][truth].get(window, {})
+            for measure, table in tables.items():
+                if measure == "snapshots" or wanted not in ("*", measure):
+                    continue
+                lines.append(
+                    f"| {TITLES.get(name, name)} | {truth} | {window} | " + _row(measure, table)
+                )
     return "\n".join(lines) + "\n"
+
+
+def _row(measure: str, table: dict) -> str:
+    """The cells of one measure's row, from its name on."""
+    cells = " | ".join(f"{100 * x:.1f}" for x in table["disagreement"])
+    ratio = table["lowest_over_highest"]
+    auc = "-" if table["auc"] is None else f"{table['auc']:.3f}"
+    return f"{measure} | {cells} | {auc} | {'inf' if ratio is None else f'{ratio:g}'} |"
 
 
 def main(
@@ -214,6 +240,7 @@ def main(
         "temperature": temperature,
         "chosen": CHOSEN,
         "persistence_snapshots": PERSISTENCE_SNAPSHOTS,
+        "truths": TRUTHS,
         "windows": {
             k: "after the burn-in" if v is None else f"t >= {v} horizon" for k, v in WINDOWS.items()
         },
@@ -239,11 +266,20 @@ def main(
     if figure is not None:
         from .figures import calibration_figure
 
-        calibration_figure(report, cases, figure, titles=TITLES, chosen=CHOSEN)
+        calibration_figure(
+            report,
+            cases,
+            figure,
+            titles=TITLES,
+            chosen=CHOSEN,
+            truth="offline_final_lag",
+            other_truth="online_final",
+        )
         written.append(f"wrote {figure}")
-    text = "Disagreement with the truth (%) per confidence decile, snapshots after the burn-in:\n"
-    text += markdown(report, cases)
-    text += "\nThe second half of each run:\n" + markdown(report, cases, "second_half")
+    text = "Labels disagreeing with the truth (%) per confidence decile, every measure:\n"
+    text += markdown(report, cases, (("offline_final_lag", "scored", "*"),))
+    text += f"\n{CHOSEN} (confidence_), every truth and window:\n"
+    text += markdown(report, cases, tuple((t, w, CHOSEN) for t in TRUTHS for w in WINDOWS))
     sys.stdout.write(text + "\n".join(written) + "\n")
     return 0
 

@@ -20,7 +20,8 @@ import numpy as np
 
 TEMPERATURE = 0.5
 """Softness of the assignment, in units of z: a point at its centre with one competitor at
-z = 1 gets p = 1 / (1 + e^-2) = 0.88. Chosen by `swarm bench confidence --temperature`."""
+z = 1 gets p = 1 / (1 + e^-2) = 0.88. The calibration hardly depends on it (0.25 to 1.0:
+AUC within 0.01; `swarm bench confidence --temperature`, docs/estimator.md)."""
 
 
 def centre_scores(values: np.ndarray, centers: np.ndarray) -> np.ndarray:

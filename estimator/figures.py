@@ -228,10 +228,13 @@ def calibration_figure(
     *,
     titles: Mapping[str, str] | None = None,
     chosen: str,
+    truth: str,
+    other_truth: str,
 ) -> None:
     """`swarm bench confidence`: per flow, the fraction of particles whose label disagrees
-    with the truth in each confidence decile, for every measure (the chosen one thick, its
-    second-half curve dashed). Measures take the palette's colours in a fixed order."""
+    with ``truth`` in each confidence decile, for every measure (the chosen one thick, its
+    second-half curve dashed, and against ``other_truth`` dotted). Measures take the
+    palette's colours in a fixed order."""
     plt = _pyplot()
     titles = titles or {}
     columns = min(len(names), 2)
@@ -241,7 +244,7 @@ def calibration_figure(
     )
     deciles = None
     for ax, name in zip(axes.flat, names, strict=False):
-        windows = report[name]
+        windows = report[name][truth]
         measures = [m for m in windows["scored"] if m != "snapshots"]
         for i, measure in enumerate(measures):
             disagreement = 100 * np.array(windows["scored"][measure]["disagreement"])
@@ -261,6 +264,15 @@ def calibration_figure(
                 ax.plot(
                     deciles, late, "--", color=set_colour(i), lw=1.4, label=f"{measure}, 2nd half"
                 )
+                ends = 100 * np.array(report[name][other_truth]["scored"][measure]["disagreement"])
+                ax.plot(
+                    deciles,
+                    ends,
+                    ":",
+                    color=set_colour(i),
+                    lw=1.6,
+                    label=f"{measure} vs {other_truth}",
+                )
         ax.set_title(titles.get(name, name), fontsize=9)
         ax.set_xlabel("confidence decile (1 = least sure)", fontsize=8)
         ax.set_ylabel("labels disagreeing with the truth (%)", fontsize=8)
@@ -271,8 +283,8 @@ def calibration_figure(
     for ax in list(axes.flat)[len(names) :]:
         ax.set_visible(False)
     fig.suptitle(
-        "membership confidence: disagreement with the truth per decile, snapshots after the "
-        "burn-in pooled",
+        f"membership confidence: labels disagreeing with the truth ({truth} unless said) per "
+        "confidence decile, snapshots after the burn-in pooled",
         fontsize=9,
     )
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -120,7 +120,7 @@ def json_schema(cls: type[fields.Record]) -> dict[str, Any]:
         required += ["v", "kind"]
     for name, kind in fields.kinds_of(cls):
         properties[name] = _kind_schema(kind)
-        if not isinstance(kind, fields.OrNone | fields.Text):
+        if not isinstance(kind, fields.OrNone | fields.Text | fields.Flag):
             required.append(name)
     document = _object(properties, required, SCHEMA_PREFIX + cls.__name__)
     if cls.__doc__:
@@ -164,8 +164,11 @@ def _kind_schema(kind: fields.Kind) -> dict[str, Any]:
         return {"type": "object", "additionalProperties": {"type": "number"}}
     if isinstance(kind, fields.OrNone):
         return {"anyOf": [_kind_schema(kind.kind), {"type": "null"}]}
-    if isinstance(kind, fields.Packed):
-        shape = _array({"type": "integer", "minimum": 0}, 1 + len(kind.tail))
+    if isinstance(kind, fields.Flag):
+        return {"type": "boolean"}
+    if isinstance(kind, fields.Packed | fields.PackedRows):
+        axes = 2 if isinstance(kind, fields.PackedRows) else 1 + len(kind.tail)
+        shape = _array({"type": "integer", "minimum": 0}, axes)
         data = {"description": f"raw bytes (msgpack bin): the {kind.dtype.str} values, row-major"}
         packed = _object(
             {"dtype": {"const": kind.dtype.str}, "shape": shape, "data": data},

@@ -26,12 +26,14 @@ def test_one_command_prints_writes_and_draws_the_calibration(tmp_path):
         "--out", str(out), "--figure", str(figure),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert "| flow | confidence | d1 |" in result.stdout
-    assert "| double gyre | boundary_softmax |" in result.stdout
-    assert "| tank gyre | label_persistence |" in result.stdout
+    assert "| flow | truth | pooled | confidence | d1 |" in result.stdout
+    assert "| double gyre | offline_final_lag | scored | boundary_softmax |" in result.stdout
+    assert "| tank gyre | online_final | second_half | boundary_softmax |" in result.stdout
+    assert "| tank gyre | offline_final_lag | scored | label_persistence |" in result.stdout
     report = json.loads(out.read_text())
     assert set(report) == {"double_gyre", "tank", "settings"}
-    table = report["double_gyre"]["scored"]["boundary_softmax"]
+    assert set(report["tank"]) == {"offline_final_lag", "online_final"}
+    table = report["double_gyre"]["offline_final_lag"]["scored"]["boundary_softmax"]
     assert len(table["disagreement"]) == 10 and sum(table["count"]) > 10_000
     assert table["mean_confidence"] == sorted(table["mean_confidence"])
     assert report["settings"]["cases"]["double_gyre"]["confidence_ms_median"] > 0

@@ -111,12 +111,12 @@ def test_calibrated_on_a_small_double_gyre():
     """The least sure tenth of the labels holds most of the disagreement; the surest none."""
     case = small_case(FULL_CASES["double_gyre"])
     pooled, _ = run_case(case, progress=False)
-    table = summarise(case, pooled)["scored"]["boundary_softmax"]
+    table = summarise(case, pooled)["offline_final_lag"]["scored"]["boundary_softmax"]
     lowest, highest = table["disagreement"][0], table["disagreement"][-1]
     assert lowest > 0.1 and lowest >= 20 * highest
     assert table["auc"] > 0.95
     # ... and better than the label's persistence, which barely knows.
-    persistence = summarise(case, pooled)["scored"]["label_persistence"]
+    persistence = summarise(case, pooled)["offline_final_lag"]["scored"]["label_persistence"]
     assert table["auc"] > persistence["auc"] + 0.2
 
 
@@ -127,7 +127,7 @@ def test_the_bickley_jet_falls_but_for_its_surest_decile():
     whole early in the run, which no margin can see."""
     case = small_case(FULL_CASES["bickley_jet"])
     pooled, _ = run_case(case, progress=False)
-    table = summarise(case, pooled)["scored"]["boundary_softmax"]
+    table = summarise(case, pooled)["offline_final_lag"]["scored"]["boundary_softmax"]
     disagreement_ = table["disagreement"]
     assert disagreement_[0] >= 2 * disagreement_[-1]
     assert disagreement_[0] > disagreement_[2] > disagreement_[7]
