@@ -2,7 +2,8 @@
 each (``--json``: one JSON object a line), as ``swarm echo`` prints samples.
 
 ``swarm get fleet/fusion/query`` prints the fusion's latest sets; ``--point X Y`` adds
-points whose sets the reply labels; ``swarm get 'fleet/observer/o1/history?after=2.5'``
+points whose sets the reply labels (``--probabilities``: with each point's probability of
+every set); ``swarm get 'fleet/observer/o1/history?after=2.5'``
 prints an observer's kept batches. The reply's message comes from the channel table.
 Exit code 1 when nothing answered or a reply is an error.
 """
@@ -33,16 +34,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("X", "Y"),
         help="fleet/fusion/query: label this point too (repeatable)",
     )
+    parser.add_argument(
+        "--probabilities",
+        action="store_true",
+        help="fleet/fusion/query: each --point's probability of every set too",
+    )
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait")
     add_zenoh_arguments(parser)
 
 
-def query_payload(points: list[list[float]] | None) -> bytes | None:
-    """The payload of a sets query with ``points``, or None (no payload: the latest sets)."""
+def query_payload(points: list[list[float]] | None, probabilities: bool = False) -> bytes | None:
+    """The payload of a sets query with ``points`` (and their probabilities if asked), or
+    None (no payload: the latest sets)."""
     if not points:
+        if probabilities:
+            raise ValueError("--probabilities needs at least one --point")
         return None
-    return schemas.SetsQuery(points=np.array(points, dtype=float)).to_bytes()
+    query = schemas.SetsQuery(points=np.array(points, dtype=float), probabilities=probabilities)
+    return query.to_bytes()
 
 
 def reply_message(key: str) -> type[schemas.Message] | None:
@@ -60,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     key = args.selector.partition("?")[0]
     try:
         check_key(key)
-        payload = query_payload(args.point)
+        payload = query_payload(args.point, args.probabilities)
         if not args.timeout > 0:
             raise ValueError(f"--timeout must be positive, got {args.timeout}")
         conf = zenoh_config(args)

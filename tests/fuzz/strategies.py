@@ -74,6 +74,7 @@ def _sets(n: int = 4) -> schemas.CoherentSets:
         stamp=1_700_000_000.25,
         source_stamps={"observer/o1": 1_700_000_000.1, "glider/g1": 1_700_000_000.0},
         positions=np.vstack([[[NAN, NAN]], np.ones((n - 1, 2))]),
+        confidence=np.linspace(0.0, 1.0, n, dtype=np.float32),
     )
 
 
@@ -130,8 +131,10 @@ SAMPLE_BUILDERS: dict[str, Callable[[], schemas.Message]] = {
         glider="g1", seq=0, t=1.5, stamp=1.0, position=(1.0, 0.5), velocity=(0.1, -0.2)
     ),
     "coherent_sets": _sets,
-    "sets_query": lambda: schemas.SetsQuery(points=[[0.5, 0.5], [1.5, 0.25]]),
-    "sets_reply": lambda: schemas.SetsReply(sets=_sets(), labels=[1, 0]),
+    "sets_query": lambda: schemas.SetsQuery(points=[[0.5, 0.5], [1.5, 0.25]], probabilities=True),
+    "sets_reply": lambda: schemas.SetsReply(
+        sets=_sets(), labels=[1, 0], probabilities=np.array([[0.2, 0.8], [0.6, 0.4]], np.float32)
+    ),
     "mission_status": _mission_status,
     "crowd_regions": _crowd_regions,
 }

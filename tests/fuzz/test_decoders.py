@@ -161,6 +161,7 @@ def test_nan_and_inf_positions_are_refused_unless_they_mean_missing(kind, values
     obj["positions"] = schemas._pack_array(positions)
     if kind == "coherent_sets":
         obj.update(ids=list(range(n)), labels=[0] * n, n_observed=0)
+        obj["confidence"] = schemas._pack_array(np.full(n, 0.5, dtype="<f4"))
     tried("schemas")
     finite_rows = np.isfinite(positions).all(axis=1)
     nan_rows = np.isnan(positions).all(axis=1)

@@ -223,6 +223,12 @@ def test_fused_sets_match_an_in_process_estimator_and_queries_answer(
     assert reply.sets == last
     assert adjusted_rand_score(direct.predict(points), reply.labels) >= 0.95
     assert query(session).labels is None and query(session).sets == last
+    # With probabilities: one row per point, argmax the label; and the confidence published.
+    asked = query(session, payload=schemas.SetsQuery(points=points, probabilities=True).to_bytes())
+    assert asked.probabilities.shape == (40, 3)
+    np.testing.assert_array_equal(asked.probabilities.argmax(axis=1), asked.labels)
+    np.testing.assert_array_equal(asked.labels, reply.labels)
+    assert last.confidence.shape == (150,) and 0 <= last.confidence.min() <= 1
     refused = query(session, payload=b"\x01not a query")
     assert isinstance(refused, str) and "msgpack" in refused
 
@@ -233,7 +239,7 @@ def test_fused_sets_match_an_in_process_estimator_and_queries_answer(
     assert stats["rejected"] == {} and stats["late_dropped"] == 0
     assert stats["tracked_particles"] == 150
     assert stats["merged_particles"] > 0
-    assert stats["queries"] == {"answered": 4, "refused": 1}
+    assert stats["queries"] == {"answered": 5, "refused": 1}
     assert set(stats["update_ms"]) >= {"p50", "p95", "max"}
     assert 0 < stats["update_ms"]["p50"] <= stats["update_ms"]["max"]
 

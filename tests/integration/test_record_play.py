@@ -140,13 +140,14 @@ def test_play_into_a_fresh_fusion_gives_the_live_final_sets(recorded, router):
             time.sleep(0.2)
         labelled = RunningProcess(swarm_command(
             "get", "fleet/fusion/query", "--point", "0.5", "0.5", "--point", "1.5", "0.5",
-            "-e", router.endpoint,
+            "--probabilities", "-e", router.endpoint,
         ))  # fmt: skip
         assert labelled.wait(30.0) == 0, labelled.output
     finally:
         assert fusion.stop(timeout=30.0) == 0, fusion.output
     line = next(x for x in labelled.output.splitlines() if x.startswith("fleet/fusion/query: "))
     assert "sets_reply sets={coherent_sets t=4 " in line and " labels=[" in line, line
+    assert " probabilities=" in line, line
     assert replayed["t"] == live.t and replayed["step"] == live.step
     assert replayed["ids"] == live.ids.tolist()
     assert adjusted_rand_score(live.labels, replayed["labels"]) == 1.0
@@ -224,6 +225,7 @@ def test_echo_prints_decoded_sets_of_a_running_scenario(tmp_path):
         (["play", "{missing}"], "cannot read"),
         (["echo", "fleet/fusion/set"], "matches no key of the swarm"),
         (["get", "fleet/nowhere"], "matches no key of the swarm"),
+        (["get", "fleet/fusion/query", "--probabilities"], "--probabilities needs at least one"),
         (["record", "--out", "{tmp}/r.txt"], "an MCAP file is named FILE.mcap"),
         (["up", str(SMALL), "--record", "{tmp}/r.txt"], "an MCAP file is named FILE.mcap"),
         (["play", "{notmcap}", "--speed", "0"], "--speed must be a positive number"),
