@@ -60,6 +60,12 @@ def test_coincident_centres_share_their_points_without_nan():
     assert proba[0, 0] == pytest.approx(proba[0, 1]) and proba[1].argmax() == 2
 
 
+def test_one_set_is_sure_everywhere():
+    values = np.random.default_rng(1).normal(size=(5, 2))
+    np.testing.assert_array_equal(soft_assignment(values, np.zeros((1, 2))), np.ones((5, 1)))
+    np.testing.assert_array_equal(membership_confidence(values, np.zeros((1, 2))), np.ones(5))
+
+
 def test_a_temperature_must_be_positive():
     with pytest.raises(ValueError, match="temperature must be positive"):
         soft_assignment(np.zeros((2, 2)), np.eye(2), temperature=0.0)
