@@ -150,8 +150,15 @@ def run_case(
     return pooled, info
 
 
-def decile_table(confidence: np.ndarray, disagrees: np.ndarray, rng: np.random.Generator) -> dict:
-    """Disagreement per confidence decile (ties cut at random), and the ROC AUC."""
+def decile_table(
+    confidence: np.ndarray,
+    disagrees: np.ndarray,
+    rng: np.random.Generator,
+    when: np.ndarray | None = None,
+) -> dict:
+    """Disagreement per confidence decile (ties cut at random), and the ROC AUC; with
+    ``when`` (each value's snapshot time), when the surest decile's disagreements happened
+    (counts in four equal spans of the pooled times)."""
     n = confidence.size
     order = np.lexsort((rng.random(n), confidence))
     decile = np.empty(n, dtype=np.intp)
@@ -162,7 +169,16 @@ def decile_table(confidence: np.ndarray, disagrees: np.ndarray, rng: np.random.G
     both = 0 < disagrees.sum() < n
     auc = float(roc_auc_score(disagrees, -confidence)) if both else None
     low, high = float(wrong[0]), float(wrong[-1])
+    extra = {}
+    if when is not None:
+        edges = np.linspace(float(when.min()), float(when.max()), 5)
+        surest_wrong = when[(decile == DECILES - 1) & disagrees]
+        extra["surest_decile_disagreements_by_time"] = {
+            "edges": [round(float(x), 3) for x in edges],
+            "counts": np.histogram(surest_wrong, bins=edges)[0].tolist(),
+        }
     return {
+        **extra,
         "disagreement": [round(float(x), 5) for x in wrong],
         "mean_confidence": [round(float(x), 4) for x in mean],
         "count": counts.tolist(),
@@ -184,12 +200,17 @@ def summarise(case: Case, pooled: Pooled) -> dict:
             if not keep.any():
                 continue
             disagrees = np.concatenate([d for d, k in zip(per_snapshot, keep, strict=True) if k])
+            when = np.repeat(times[keep], per_snapshot[0].size)  # every snapshot: all particles
             tables: dict = {"snapshots": int(keep.sum())}
             for name, values in pooled.confidence.items():
                 rng = np.random.default_rng(case.seed)  # the same ties for every measure
                 kept = np.concatenate([v for v, k in zip(values, keep, strict=True) if k])
-                tables[name] = decile_table(kept, disagrees, rng)
+                tables[name] = decile_table(kept, disagrees, rng, when)
             out[truth][window] = tables
+        out[truth]["per_snapshot"] = {
+            "t": [round(t, 4) for t in pooled.times],
+            "disagreement": [round(float(d.mean()), 5) for d in per_snapshot],
+        }
     return out
 
 

@@ -37,6 +37,11 @@ def test_one_command_prints_writes_and_draws_the_calibration(tmp_path):
     assert len(table["disagreement"]) == 10 and sum(table["count"]) > 10_000
     assert table["mean_confidence"] == sorted(table["mean_confidence"])
     assert report["settings"]["cases"]["double_gyre"]["confidence_ms_median"] > 0
+    by_time = table["surest_decile_disagreements_by_time"]
+    assert len(by_time["edges"]) == 5 and len(by_time["counts"]) == 4
+    per_snapshot = report["tank"]["online_final"]["per_snapshot"]
+    assert len(per_snapshot["t"]) == len(per_snapshot["disagreement"]) > 10
+    assert per_snapshot["disagreement"][-1] == 0.0  # the last snapshot is its own end
     assert figure.stat().st_size > 10_000
 
 
