@@ -33,8 +33,10 @@ ESTIMATOR_CORE = (
     "estimator.kernels",
     "estimator.clustering",
     "estimator.confidence",
+    "estimator.set_count",
     "estimator.accumulator",
     "estimator.checks",
+    "estimator.blas",
 )
 IO_MODULES = frozenset(
     {

@@ -138,3 +138,15 @@ def test_the_bickley_jet_falls_but_for_its_surest_decile():
     assert disagreement_[0] >= 2 * disagreement_[-1]
     assert disagreement_[0] > disagreement_[2] > disagreement_[7]
     assert table["auc"] > 0.65
+
+
+def test_with_an_automatic_set_count_the_columns_follow_the_count_in_force():
+    flow = DoubleGyre()
+    x0 = uniform_particles(flow, 300, np.random.default_rng(4))
+    trajectory = advect(flow, x0, np.linspace(0.0, 10.0, 11))
+    est = OnlineCoherentSets(n_sets="auto", sigma=0.75, n_features=60, random_state=0)
+    est.fit(trajectory)
+    proba = est.predict_proba(x0[:50])
+    assert proba.shape == (50, est.n_sets_)
+    np.testing.assert_array_equal(proba.argmax(axis=1), est.predict(x0[:50]))
+    assert est.confidence_.shape == (300,) and 0 <= est.confidence_.min() <= 1
