@@ -162,7 +162,8 @@ class LocalPoints:
             raise ValueError("no previous clustering")
         labels, _ = self.nearest(centers)
         counts = np.zeros((n_sets, n_sets), dtype=np.int64)
-        np.add.at(counts, (labels, self.previous), 1)
+        kept = self.previous < n_sets  # a previous clustering with more sets: not kept
+        np.add.at(counts, (labels[kept], self.previous[kept]), 1)
         return counts
 
 
@@ -217,9 +218,11 @@ def kmeans_plusplus(points: np.ndarray, n_sets: int, rng: np.random.Generator) -
 
 def label_mapping(labels: np.ndarray, previous: np.ndarray, n_sets: int) -> np.ndarray:
     """``mapping[j]``: the number set j takes, that of the previous set it overlaps most
-    (one-to-one, maximising the total overlap)."""
+    (one-to-one, maximising the total overlap). ``previous`` may have had another number of
+    sets: its numbers from ``n_sets`` up are not kept (every number stays below n_sets)."""
     overlap = np.zeros((n_sets, n_sets), dtype=np.int64)
-    np.add.at(overlap, (labels, previous), 1)
+    kept = previous < n_sets
+    np.add.at(overlap, (labels[kept], previous[kept]), 1)
     return mapping_of(overlap)
 
 
@@ -238,11 +241,20 @@ def cluster_eigenfunctions(
     rng: np.random.Generator,
     *,
     previous: np.ndarray | None = None,
+    previous_sets: int | None = None,
     n_init: int = 10,
 ) -> Clustering:
-    """k-means on eigenfunction values (n x k): ``cluster_points`` on a local array."""
+    """k-means on eigenfunction values (n x k): ``cluster_points`` on a local array.
+    ``previous_sets``: how many sets ``previous`` had (default ``n_sets``)."""
     points = LocalPoints(values, previous)
-    result = cluster_points(points, n_sets, rng, has_previous=previous is not None, n_init=n_init)
+    result = cluster_points(
+        points,
+        n_sets,
+        rng,
+        has_previous=previous is not None,
+        follow=previous is not None and previous_sets in (None, n_sets),
+        n_init=n_init,
+    )
     labels, _ = points.nearest(result.found)
     return Clustering(result.mapping[labels], result.centers, result.inertia)
 
@@ -264,6 +276,7 @@ def cluster_points(
     rng: np.random.Generator,
     *,
     has_previous: bool,
+    follow: bool | None = None,
     n_init: int = 10,
 ) -> Result:
     """k-means on a point set, set numbers matched to the previous clustering's.
@@ -278,29 +291,38 @@ def cluster_points(
     the same one) is refined on every point and compared there (with many sets, k-means
     has near-equal optima that a subsample cannot tell apart: choosing on the subsample
     made the sets flicker). Set numbers are then matched to the previous ones.
+
+    ``follow`` (default ``has_previous``) False: the previous clustering had another number
+    of sets (the count changed), so there is nothing to follow: the fresh runs alone
+    decide, and their numbers are then matched to the previous ones as far as they go (all
+    stay below n_sets).
     """
+    follow = has_previous if follow is None else follow
     n = points.n
     subsampled = n > RESTART_SAMPLE
     index = rng.choice(n, RESTART_SAMPLE, replace=False) if subsampled else np.arange(n)
     sample = points.rows(index)
-    restarts = n_init if not has_previous else min(n_init, RESTARTS_WITH_PREVIOUS)
+    restarts = min(n_init, RESTARTS_WITH_PREVIOUS) if follow else n_init
     starts = [kmeans_plusplus(sample, n_sets, rng) for _ in range(restarts)]
     fresh = min((lloyd(sample, start) for start in starts), key=lambda run: run.inertia)
-    identity = np.arange(n_sets)
-    if not has_previous:
-        if not subsampled:
-            return Result(fresh.centers, identity, fresh.centers, fresh.inertia)
-        run = lloyd_on(points, fresh.centers)
-        return Result(run.centers, identity, run.centers, run.inertia)
-    best = lloyd_on(points, centres_of(points.previous_sums(n_sets), fresh.centers))
-    # Refining the fresh run on every point costs a full Lloyd: only when it may win.
-    margin = FRESH_MARGIN if subsampled else 0.0  # on every point, the better one wins
-    if fresh.inertia < (1.0 - margin) * _inertia(sample, best.centers):
-        refined = (
+    if not follow:
+        best = (
             lloyd_on(points, fresh.centers) if subsampled else Centres(fresh.centers, fresh.inertia)
         )
-        if refined.inertia < best.inertia:
-            best = refined
+        if not has_previous:
+            return Result(best.centers, np.arange(n_sets), best.centers, best.inertia)
+    else:
+        best = lloyd_on(points, centres_of(points.previous_sums(n_sets), fresh.centers))
+        # Refining the fresh run on every point costs a full Lloyd: only when it may win.
+        margin = FRESH_MARGIN if subsampled else 0.0  # on every point, the better one wins
+        if fresh.inertia < (1.0 - margin) * _inertia(sample, best.centers):
+            refined = (
+                lloyd_on(points, fresh.centers)
+                if subsampled
+                else Centres(fresh.centers, fresh.inertia)
+            )
+            if refined.inertia < best.inertia:
+                best = refined
     mapping = mapping_of(points.overlap(best.centers, n_sets))
     centers = np.empty_like(best.centers)
     centers[mapping] = best.centers

@@ -386,6 +386,8 @@ class Reducer:
     ):
         if params.solver != "nystrom":
             raise ValueError("a sharded fusion needs the nystrom solver")
+        if not isinstance(params.n_sets, int):
+            raise ValueError(f"a sharded fusion needs a fixed n_sets, got {params.n_sets!r}")
         if type(params.random_state) is not int:
             raise ValueError("a sharded fusion needs an int random_state (shards draw alike)")
         self.params = params

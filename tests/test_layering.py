@@ -32,8 +32,11 @@ ESTIMATOR_CORE = (
     "estimator.solvers",
     "estimator.kernels",
     "estimator.clustering",
+    "estimator.confidence",
+    "estimator.set_count",
     "estimator.accumulator",
     "estimator.checks",
+    "estimator.blas",
 )
 IO_MODULES = frozenset(
     {

@@ -35,6 +35,7 @@ from estimator.services.shards import (
     shard_key,
     zenoh_caller,
 )
+from estimator.set_count import AUTO, PATIENCE
 from estimator.solvers import PRECISIONS, SOLVERS
 from swarm.wire import keys, schemas
 from swarm.wire.budgets import SourceBudgets
@@ -56,17 +57,23 @@ log = logging.getLogger(__name__)
 
 def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
     """The estimator the flags ask for; ValueError naming the flag when one is wrong."""
-    n_sets = positive_int("--n-sets", args.n_sets)
+    n_sets = largest_count(args)
     positive_number("--sigma", args.sigma)
     positive_number("--eps", args.eps)
     n_features = positive_int("--n-features", args.n_features)
+    if args.n_sets == AUTO and n_features <= n_sets:  # the gap after --max-sets is solved
+        raise ValueError(
+            f"--n-features ({n_features}) must exceed --max-sets ({n_sets}) with --n-sets auto"
+        )
     if n_features < n_sets:
         raise ValueError(f"--n-features ({n_features}) must be at least --n-sets ({n_sets})")
     period = None
     if args.period_x is not None:
         period = (positive_number("--period-x", args.period_x), None)
     return OnlineCoherentSets(
-        n_sets=n_sets,
+        n_sets=args.n_sets,
+        max_sets=args.max_sets,
+        count_patience=args.count_patience,
         kernel=args.kernel,
         sigma=args.sigma,
         eps=args.eps,
@@ -80,10 +87,55 @@ def make_estimator(args: argparse.Namespace) -> OnlineCoherentSets:
     )
 
 
+def n_sets_arg(text: str) -> int | str:
+    """--n-sets: a positive integer or "auto"."""
+    if text == AUTO:
+        return AUTO
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f'expected a positive integer or "auto", got {text!r}'
+        ) from None
+
+
+def largest_count(args: argparse.Namespace) -> int:
+    """The most sets the flags allow: --n-sets, or --max-sets with --n-sets auto (checked)."""
+    if args.n_sets == AUTO:
+        count = positive_int("--max-sets", args.max_sets)
+        if count < 2:
+            raise ValueError(f"--max-sets must be at least 2, got {count}")
+        positive_int("--count-patience", args.count_patience)
+        return count
+    return positive_int("--n-sets", args.n_sets)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="fusion", help="presence id (default: fusion)")
     est = parser.add_argument_group("estimator")
-    est.add_argument("--n-sets", type=int, default=3, help="coherent sets (default: 3)")
+    est.add_argument(
+        "--n-sets",
+        type=n_sets_arg,
+        default=3,
+        metavar="COUNT",
+        help='coherent sets, or "auto": chosen from the spectrum after every update, '
+        "between 2 and --max-sets; the sets message carries the count (default: 3)",
+    )
+    est.add_argument(
+        "--max-sets",
+        type=int,
+        default=10,
+        metavar="COUNT",
+        help="with --n-sets auto: the largest count (default: 10)",
+    )
+    est.add_argument(
+        "--count-patience",
+        type=int,
+        default=PATIENCE,
+        metavar="UPDATES",
+        help="with --n-sets auto: updates in a row a new count must win before it is "
+        f"taken (default: {PATIENCE})",
+    )
     est.add_argument("--kernel", choices=KERNELS, default="gaussian", help="(default: gaussian)")
     # Not OnlineCoherentSets()'s sigma 1.0 and eps 1e-3, neutral choices for data of any
     # scale: the service's defaults are the double gyre's of Table I (its domain is 2 x 1).
@@ -211,9 +263,11 @@ def check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--window must be >= 0, got {args.window}")
     if args.reference_patience < 1:
         raise ValueError(f"--reference-patience must be >= 1, got {args.reference_patience}")
-    if args.min_observed < max(1, args.n_sets):
+    most = largest_count(args)
+    if args.min_observed < most:
+        flag = "--max-sets" if args.n_sets == AUTO else "--n-sets"
         raise ValueError(
-            f"--min-observed ({args.min_observed}) must be at least --n-sets ({args.n_sets}): "
+            f"--min-observed ({args.min_observed}) must be at least {flag} ({most}): "
             "the estimator needs as many particles as sets"
         )
     positive_number("--status-every", args.status_every)
@@ -222,6 +276,8 @@ def check_args(args: argparse.Namespace) -> None:
     if args.shard is not None or args.reduce is not None:
         if args.solver != "nystrom":
             raise ValueError("a sharded fusion needs --solver nystrom")
+        if args.n_sets == AUTO:
+            raise ValueError("a sharded fusion needs a fixed --n-sets (not auto)")
         if args.checkpoint is not None and args.reduce is not None:
             raise ValueError("--checkpoint is not supported with --reduce")
     if args.shard is not None:
@@ -371,7 +427,7 @@ def serve(
             if host is not None:
                 calls = serve_shard_queries(session, shard_key(process_id), host, service.rejects)
             log.info(
-                "fusion ready (id %s, %d sets, window %d, min observed %d)",
+                "fusion ready (id %s, %s sets, window %d, min observed %d)",
                 process_id,
                 args.n_sets,
                 args.window,
@@ -415,7 +471,7 @@ def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
         loop = ReducerLoop(params, remotes)
         publisher = session.declare_publisher(keys.FUSION_SETS_KEY, encoding=schemas.ENCODING)
         token = declare_presence(session, "fusion", args.id)
-        log.info("fusion ready (id %s, reducer of %d shards, %d sets)", args.id, n_shards,
+        log.info("fusion ready (id %s, reducer of %d shards, %s sets)", args.id, n_shards,
                  args.n_sets)  # fmt: skip
         last_status = time.monotonic()
         try:

@@ -17,6 +17,10 @@ TARGETS: dict[str, tuple[str, str]] = {
         "estimator.benchmark",
         "Nystrom vs exact vs deeptime KernelCCA (time, memory, agreement); the paper's scale",
     ),
+    "confidence": (
+        "estimator.calibration",
+        "membership confidence: disagreement with the truth per confidence decile",
+    ),
     "swarm": (
         "swarm.app.bench_swarm",
         "the whole swarm as processes: latency, traffic, memory, backlog",
@@ -24,6 +28,10 @@ TARGETS: dict[str, tuple[str, str]] = {
     "soak": (
         "swarm.app.soak",
         "full scale for minutes, random kills and restarts: survival, memory",
+    ),
+    "set-count": (
+        "estimator.set_count_bench",
+        'the set count n_sets="auto" chooses over time, per flow, beside the known count',
     ),
     "schemas": (
         "swarm.app.bench_schemas",

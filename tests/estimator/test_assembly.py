@@ -652,6 +652,11 @@ def test_fuser_matches_an_estimator_fed_the_same_snapshots(gyre_batches):
     reply = fuser.query(points)
     assert reply.sets is last
     np.testing.assert_array_equal(reply.labels, direct.predict(points))
+    assert reply.probabilities is None
+    np.testing.assert_array_equal(last.confidence, direct.confidence_.astype(np.float32))
+    asked = fuser.query(points, probabilities=True)
+    np.testing.assert_allclose(asked.probabilities, direct.predict_proba(points), atol=1e-6)
+    np.testing.assert_array_equal(asked.labels, reply.labels)
     assert fuser.query(None).labels is None
     # Round trip through the wire format: what the service publishes decodes.
     assert schemas.CoherentSets.from_bytes(last.to_bytes()) == last
@@ -688,6 +693,10 @@ def test_summarise_ms():
         (["--status-every", "0"], "--status-every"),
         (["--id", "a/b"], "--id"),
         (["--out", "/nonexistent-dir/stats.json"], "--out"),
+        (["--n-sets", "auto", "--max-sets", "1"], "--max-sets must be at least 2"),
+        (["--n-sets", "auto", "--max-sets", "12"], "--min-observed (10) must be at least"),
+        (["--n-sets", "auto", "--n-features", "10"], "must exceed --max-sets"),
+        (["--n-sets", "auto", "--count-patience", "0"], "--count-patience"),
     ],
     ids=lambda v: " ".join(v) if isinstance(v, list) else None,
 )
@@ -697,3 +706,12 @@ def test_cli_refuses_bad_flags_before_opening_a_session(flags, message, caplog):
     with caplog.at_level(logging.ERROR, logger="estimator.services.fusion_cli"):
         assert run(parser.parse_args(flags)) == 2  # a usage error
     assert message in caplog.text
+
+
+def test_cli_n_sets_is_a_count_or_auto():
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert parser.parse_args(["--n-sets", "auto"]).n_sets == "auto"
+    assert parser.parse_args(["--n-sets", "4"]).n_sets == 4
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--n-sets", "three"])
