@@ -80,7 +80,11 @@ def test_a_host_cut_off_is_noticed_the_others_carry_on_and_it_rejoins(
         )
         for host in ("b", "c")
     }  # fmt: skip
-    listener = start_process(hosts.argv("a", sys.executable, SCRIPT, "listen"), name="listener")
+    listener = start_process(
+        hosts.argv("a", sys.executable, SCRIPT, "listen"),
+        env={**os.environ, "PYTHONPATH": os.path.dirname(os.path.dirname(SCRIPT))},
+        name="listener",
+    )  # (run as a script, it imports tests/support as the tests do)
     for host, observer in observers.items():
         observer.wait_for_line(rf"observer o{host} ready", STARTUP)
     listener.wait_for_line("listening", STARTUP)
