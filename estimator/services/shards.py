@@ -97,7 +97,9 @@ class ShardHost:
     reducer's calls with an estimator.sharding.Shard."""
 
     def __init__(self, params: OnlineCoherentSets, shard: int, n_shards: int, *, keep: int = KEEP):
-        self.params = params
+        if not isinstance(params.random_state, int):
+            raise ValueError("a shard needs an int random_state (its reducer draws alike)")
+        self.params, self.seed = params, params.random_state
         self.shard, self.n_shards, self.keep = shard, n_shards, keep
         self.params_json = params_text(params)
         self._lock = threading.Lock()
@@ -192,7 +194,7 @@ class ShardHost:
         worker = Shard(
             self._index,
             kernel,
-            landmark_order(self.params.random_state, n),
+            landmark_order(self.seed, n),
             n_features=min(int(self.params.n_features), n),
             precision=self.params.precision,
         )
