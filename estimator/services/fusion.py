@@ -168,6 +168,12 @@ class FusionService:
             "sources": [],
         }
 
+    def reset_tracking(self) -> None:
+        """Forget the tracked particles: the next snapshot released is a new reference (a
+        sharded fusion's reducer asks it of shards that disagree on the reference)."""
+        with self._lock:
+            self.assembler.reset_tracking()
+
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:

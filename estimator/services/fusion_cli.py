@@ -421,6 +421,8 @@ def serve(
         )
         if resume is not None:
             service.resume_from(*resume)
+        if host is not None:
+            host.on_retrack = service.reset_tracking
         calls = None
         try:
             service.start()

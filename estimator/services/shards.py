@@ -113,6 +113,9 @@ class ShardHost:
         self.needs_restore = False  # restarted from a saved reference: the reducer rebuilds
         self.on_reference: Callable[[Snapshot], None] | None = None
         self.on_commit: Callable[[float, int], None] | None = None  # (t, next index)
+        # Asks the service for a new reference (FusionService.reset_tracking).
+        self.on_retrack: Callable[[], None] | None = None
+        self._retrack_after: float | None = None  # a reference is taken only after this t
         self._current_index = 0
         self._committed: float | None = None  # the last time labelled, and the labels before
         self._prior_labels: np.ndarray | None = None
@@ -133,6 +136,11 @@ class ShardHost:
         """A snapshot the service assembled (a reference starts a new tracking)."""
         with self._lock:
             if snapshot.reference:
+                after = self._retrack_after
+                if after is not None and snapshot.t <= after:
+                    self._retrack()  # too early: the reducer asked for a later one
+                    return
+                self._retrack_after = None
                 self._set_reference(snapshot)
                 self.needs_restore = False
                 if self.on_reference is not None:
@@ -142,6 +150,11 @@ class ShardHost:
             while len(self._held) > self.keep:
                 self._held.popitem(last=False)
                 self.dropped += 1
+
+    def _retrack(self) -> None:
+        if self.on_retrack is None:
+            raise ValueError("this shard cannot take a new reference")
+        self.on_retrack()
 
     def answer(self, call: ShardCall) -> ShardAnswer:
         with self._lock:
@@ -159,6 +172,11 @@ class ShardHost:
         reference = self._reference
         if reference is None:
             return self._reply(call, "not_ready", detail="no reference yet")
+        if call.op == "retrack":
+            self._retrack_after = call.t
+            self._retrack()
+            log.info("new reference asked for, after t=%g", call.t)
+            return self._reply(call)
         if call.op == "status":
             times = np.array([t for t in self._held if t > call.t][: schemas.MAX_SHARD_TIMES])
             return self._reply(
@@ -543,13 +561,14 @@ class ReducerLoop:
         self.last_t = -np.inf
         self.counts = {
             "updates": 0, "references": 0, "skipped": 0, "shard_errors": 0, "calls": 0,
-            "restores": 0, "polls": 0,
+            "restores": 0, "polls": 0, "retracks": 0,
         }  # fmt: skip
         # Every shard asked at once: a round costs the slowest shard's time, not the sum.
         self._pool = ThreadPoolExecutor(max_workers=max(len(self.shards), 1))
         self.waiting = ""  # why the last poll fused nothing
         self.update_ms: list[float] = []
         self._labels: dict[int, np.ndarray] = {}  # each shard's last labels, to restore it
+        self._retrack_t: float | None = None  # the time after which new references were asked
 
     def fan_out(
         self, ask: Callable[[Any], Any], shards: Sequence[Any], counted: str = "calls"
@@ -581,6 +600,7 @@ class ReducerLoop:
         references = {(s.reference_t, s.n) for s in statuses}
         if len(references) > 1:
             self.waiting = f"shards disagree on the reference: {sorted(references)}"
+            self._retrack(statuses)
             return None
         ((reference_t, n),) = references
         assert reference_t is not None
@@ -620,6 +640,23 @@ class ReducerLoop:
         self.reducer, self.reference_t, self.last_t = reducer, reference_t, reference_t
         self.counts["references"] += 1
         log.info("reference at t=%g: %d particles over %d shards", reference_t, n, len(self.shards))
+
+    def _retrack(self, statuses: Sequence[ShardAnswer]) -> None:
+        """Shards that took different references (one missed the first snapshot): all are
+        asked to take their first reference after every time any of them holds, once per
+        disagreement (again only if they disagree on later references)."""
+        latest = max(s.reference_t or 0.0 for s in statuses)
+        if self._retrack_t is not None and latest <= self._retrack_t:
+            return  # asked already: waiting for the new references
+        after = max(
+            max([latest, *(s.times.tolist() if s.times is not None else [])]) for s in statuses
+        )
+        for shard in self.shards:
+            shard.t = after
+        self.fan_out(lambda shard: shard.ask("retrack"), self.shards)
+        self._retrack_t = after
+        self.counts["retracks"] += 1
+        log.warning("shards disagree on the reference: all asked for one after t=%g", after)
 
     def _restore(self, shards: Sequence[RemoteShard]) -> None:
         assert self.reducer is not None and self.reducer.reference is not None

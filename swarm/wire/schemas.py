@@ -581,6 +581,7 @@ SHARD_OPS = (
     "overlap",
     "commit",
     "restore",
+    "retrack",
 )
 SHARD_STATUSES = ("ok", "not_ready", "missing", "refused")
 MAX_SHARD_SIDE = 4096
@@ -605,6 +606,7 @@ _CALL_NEEDS = {
     "commit": ("centers", "mapping"),
     "status": (),
     "restore": ("landmarks", "projection", "mean"),
+    "retrack": (),
 }
 
 
@@ -625,7 +627,8 @@ class ShardCall(Message):
     time ``t`` in the tracking that began with the reference at ``reference_t``, with the
     arrays that op needs (RULES say which). "restore" rebuilds a restarted shard from its
     saved reference: the reference landmarks, projection and feature mean, and its
-    particles' last labels."""
+    particles' last labels. "retrack": forget the reference and take the first one after
+    world time ``t`` (shards that disagree on the reference)."""
 
     KIND: ClassVar[str] = "shard_call"
     RULES: ClassVar[tuple[Rule, ...]] = (_call_complete,)

@@ -160,6 +160,49 @@ def test_an_update_that_fails_half_way_is_asked_again_and_equals_the_single_fuse
         assert np.array_equal(mine.labels, theirs.labels)
 
 
+def test_shards_that_took_different_references_are_asked_for_a_later_common_one():
+    """Shard 1 missed the first snapshot and took the second as its reference: the
+    reducer asks every shard for a reference after all they hold; each service resets its
+    tracking (here: the test makes the next snapshot a reference), references earlier than
+    asked are refused again, and the sets then equal a single fuser's from that reference."""
+    stream = snapshots(steps=8)
+    as_reference = [
+        Snapshot(
+            s.t, s.ids, np.nan_to_num(s.positions, nan=0.5), s.ids.size, {}, True, 0, 2, "window"
+        )
+        for s in stream
+    ]
+    hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, 2) for i in range(2)]
+    resets = [0, 0]
+    for i, host in enumerate(hosts):
+        host.on_retrack = lambda i=i: resets.__setitem__(i, resets[i] + 1)
+    remotes = [RemoteShard(i, through_bytes(h, {"bytes": 0}), 3) for i, h in enumerate(hosts)]
+    loop = ReducerLoop(OnlineCoherentSets(**PARAMS), remotes)
+    hosts[0].offer(stream[0])
+    hosts[1].offer(as_reference[1])
+    for host in hosts:
+        host.offer(stream[2])
+    assert loop.poll() is None and "disagree" in loop.waiting
+    assert resets == [1, 1] and loop.counts["retracks"] == 1
+    assert loop.poll() is None and loop.counts["retracks"] == 1  # asked once
+    hosts[0].offer(as_reference[2])  # too early (not after t=1.0): refused, reset again
+    assert resets == [2, 1]
+    for host in hosts:
+        host.offer(as_reference[3])
+    got = []
+    for snapshot in stream[4:]:
+        for host in hosts:
+            host.offer(snapshot)
+        got.extend(iter(loop.poll, None))
+    assert loop.counts["references"] == 1
+    single = Fuser(OnlineCoherentSets(**PARAMS))
+    expected = [single.fuse(s) for s in [as_reference[3], *stream[4:]]][1:]
+    assert [s.t for s in got] == [s.t for s in expected]
+    for mine, theirs in zip(got, expected, strict=True):
+        assert np.abs(mine.eigenvalues - theirs.eigenvalues).max() < 1e-9
+        assert np.array_equal(mine.labels, theirs.labels)
+
+
 def test_a_snapshot_one_shard_never_had_is_skipped():
     stream = snapshots(steps=4)
     hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, 2) for i in range(2)]
