@@ -39,6 +39,7 @@ from estimator.services.limits import (
 )
 from estimator.services.limits import query_budgets as query_budgets_
 from estimator.services.resume import SequenceGaps, Sourced, fetch_history, replay_plan
+from estimator.stages import StageClock
 from swarm.wire import keys, roles, schemas
 from swarm.wire.budgets import SourceBudgets
 from swarm.wire.guard import GuardedSubscriber
@@ -110,6 +111,7 @@ class FusionService:
         self._presence_lines = LogThrottle(warn_interval, burst=10)
         self._live_version = 0
         self._counts: Counter[str] = Counter()
+        self.stages = StageClock()  # where each update's latency goes (estimator.stages)
         self._fused_generation: int | None = None
         self._started = time.monotonic()
         self._threads: list[threading.Thread] = []
@@ -275,6 +277,7 @@ class FusionService:
 
     def _sample_callback(self, role: str, source: roles.Source):
         def on_sample(sample: Any) -> None:
+            arrived = time.time()
             key = str(sample.key_expr)
             try:
                 message = decode_source(source, key, sample.payload)
@@ -293,6 +296,10 @@ class FusionService:
                     if self._heard is not None:
                         self._heard.add(sender)
                         self._heard_cond.notify_all()
+            try:  # before the put: the assembler may release its time at once
+                self.stages.arrived(time_key(message.t), message.stamp, arrived, time.time())
+            except Rejected:
+                pass  # a time beyond MAX_TIME: the assembler refuses it
             try:
                 self._inbox.put_nowait((sender, message))
             except queue.Full:
@@ -423,7 +430,9 @@ class FusionService:
                 except Exception:
                     log.exception("assembler failed on a message; going on")
                     self._counts["assembler_errors"] += 1
+            now = time.time()
             for snapshot in released:
+                self.stages.released(time_key(snapshot.t), now, snapshot.released_by)
                 self._submit(snapshot)
 
     def _replay_history(self, messages: list[Sourced], what: str = "history replayed") -> int:
@@ -524,6 +533,7 @@ class FusionService:
             with self._lock:
                 self._counts["stale"] += 1
             return
+        started = time.time()
         try:
             sets = self.fuser.fuse(snapshot)
         except ValueError as exc:
@@ -545,7 +555,9 @@ class FusionService:
             )
         else:
             assert sets is not None
+            done = time.time()
             self._publisher.put(sets.to_bytes())
+            self.stages.finished(time_key(snapshot.t), started, done, time.time())
             with self._lock:
                 self._counts["updates_published"] += 1
             log.debug(
@@ -658,6 +670,7 @@ class FusionService:
             },
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
             "update_ms": self.fuser.update_summary(),
+            "stages_ms": self.stages.summary(),
             "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),
             "resumed": None
             if self._resume is None

@@ -341,6 +341,7 @@ def run_benchmark(
             started_at=sampler.started_at,
             world_done_at=None if world is None else world.done_at,
             latencies_ms=[] if monitor is None else monitor.recorder.latencies_ms(),
+            sets_transit_ms=[] if monitor is None else monitor.recorder.sets_transit_ms(),
             final_traffic=None if monitor is None else monitor.traffic(),
             summary=result.summary,
         )

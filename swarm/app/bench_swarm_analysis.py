@@ -16,13 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from estimator.stages import STAGES
 from swarm.app.evaluation import percentiles_ms
 from swarm.app.scenario import Scenario
 from swarm.wire import roles
 
 # name -> (bound, comparison)
 TARGETS: Mapping[str, tuple[float, str]] = {
-    "latency_p95_beyond_update_ms": (150.0, "<="),
+    "latency_p95_beyond_update_ms": (60.0, "<="),
     "memory_slope_mb_per_min": (1.0, "<="),
     "lag_slope_steps_per_min": (2.0, "<="),
 }
@@ -324,6 +325,22 @@ def fusion_queue_summary(
     }
 
 
+def stage_summary(
+    stages: Mapping[str, Any] | None, sets_transit_ms: Sequence[float]
+) -> dict[str, Any]:
+    """The fusion's stages (its stats' ``stages_ms``, estimator.stages; whole run) and the
+    sets' transit to the monitor: ``{stage: {"p50", "p95", "max", "count"}}``, in the
+    pipeline's order, and ``released_by``."""
+    out: dict[str, Any] = {}
+    for name in STAGES:  # the stats file's keys come sorted
+        row = (stages or {}).get(name)
+        if isinstance(row, Mapping):
+            out[name] = {k: row.get(k) for k in ("p50", "p95", "max", "count")}
+    out["sets_to_monitor"] = percentiles(sets_transit_ms)
+    out["released_by"] = dict((stages or {}).get("released_by") or {})
+    return out
+
+
 def analyse(
     *,
     warmup: float,
@@ -335,8 +352,13 @@ def analyse(
     latencies_ms: Sequence[float],
     final_traffic: Mapping[str, Mapping[str, int]] | None,
     summary: Mapping[str, Any],
+    sets_transit_ms: Sequence[float] = (),
 ) -> dict[str, Any]:
-    """Every figure of the JSON, from what was sampled and the launcher's summary."""
+    """Every figure of the JSON, from what was sampled and the launcher's summary.
+
+    ``sets_transit_ms``: per CoherentSets the monitor received, its receive time minus
+    the sets' own stamp (the publication side of the latency, which the fusion's stages
+    end before)."""
     assert scenario.world is not None
     world = scenario.world
     done = None if world_done_at is None or started_at is None else world_done_at - started_at
@@ -376,6 +398,7 @@ def analyse(
             "update_ms": {k: update.get(k) for k in ("p50", "p95", "max", "mean", "count")},
             "p95_beyond_update": beyond,
             "steady_from_s": warmup,
+            "stages": stage_summary((stats or {}).get("stages_ms"), sets_transit_ms),
         },
         "traffic": traffic,
         "snapshots": snapshot_summary(events, stats, traffic, world.steps),
@@ -472,6 +495,17 @@ def markdown(results: Mapping[str, Any]) -> str:
         ("estimator update (ms)", lat["update_ms"]),
     ):
         lines.append(f"| {label} | {fmt(row['p50'])} | {fmt(row['p95'])} | {fmt(row['max'])} |")
+    stages = {k: v for k, v in (lat.get("stages") or {}).items() if k != "released_by"}
+    if stages:
+        released = lat["stages"].get("released_by") or {}
+        how = ", ".join(f"{n} {c}" for n, c in released.items()) or "-"
+        lines += [
+            "",
+            f"| where the time goes (ms, whole run; released: {how}) | p50 | p95 | max |",
+            "|---|---:|---:|---:|",
+        ]
+        for name, row in stages.items():
+            lines.append(f"| {name} | {fmt(row['p50'])} | {fmt(row['p95'])} | {fmt(row['max'])} |")
     lines += [
         "",
         "| key class | messages | msg/s | KB/s | mean KB |",

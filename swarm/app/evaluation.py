@@ -53,6 +53,7 @@ class Recorder:
         self._seen_ids: dict[float, list[np.ndarray]] = defaultdict(list)
         self._seen_gliders: dict[float, set[str]] = defaultdict(set)
         self._latencies_ms: list[float] = []
+        self._sets_transit_ms: list[float] = []  # received - the sets' own stamp
         self._sets: schemas.CoherentSets | None = None
         self._sets_count = 0
         self._sets_monotonic: float | None = None
@@ -86,6 +87,7 @@ class Recorder:
         latencies = [(received - stamp) * 1000.0 for stamp in sets.source_stamps.values()]
         with self._lock:
             self._latencies_ms.extend(latencies)
+            self._sets_transit_ms.append((received - sets.stamp) * 1000.0)
             self._sets = sets
             self._sets_count += 1
             self._sets_monotonic = time.monotonic()
@@ -142,6 +144,12 @@ class Recorder:
     def latencies_ms(self) -> np.ndarray:
         with self._lock:
             return np.asarray(self._latencies_ms, dtype=float)
+
+    def sets_transit_ms(self) -> np.ndarray:
+        """Per CoherentSets received: its receive time minus its ``stamp`` (taken as the
+        fusion built it): encoding, publication, the network and this monitor's callback."""
+        with self._lock:
+            return np.asarray(self._sets_transit_ms, dtype=float)
 
     def truth(self) -> list[TruthStep]:
         """Recorded truth steps, in step order."""

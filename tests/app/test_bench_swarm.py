@@ -11,6 +11,7 @@ import subprocess
 import pytest
 from support import REPO_ROOT, swarm_command
 
+from estimator.stages import STAGES
 from swarm.app import bench_swarm as bm
 from swarm.app import bench_swarm_analysis as analysis
 from swarm.app import scenario as sc
@@ -205,6 +206,54 @@ def test_analyse_made_up_samples():
     assert lag_target["met"] is None  # the world ran 20 s: too short to judge a slope
     assert lag_target["why"] == f"{20 - settings.warmup:.0f} s of steady run, 60 s needed"
     assert out["targets"]["latency_p95_beyond_update_ms"]["met"] is True
+    assert out["latency_ms"]["stages"] == {
+        "sets_to_monitor": analysis.percentiles([]),
+        "released_by": {},
+    }
+
+
+def test_stage_table_follows_the_fusion_stats():
+    """The fusion's stages and the sets' transit, in the JSON and in their own table."""
+    from estimator.stages import StageClock
+
+    clock = StageClock()
+    for key in range(20):
+        base = float(key)
+        clock.arrived(key, base, base + 0.002, base + 0.003)
+        clock.arrived(key, base + 0.001, base + 0.020, base + 0.021)
+        clock.released(key, base + 0.025, "complete")
+        clock.finished(key, base + 0.026, base + 0.026 + 0.002 * key, base + 0.031 + 0.002 * key)
+    stages = dict(sorted(clock.summary().items()))  # as the stats file has them
+    out = analysis.stage_summary(stages, [4.0, 6.0, 8.0])
+    assert list(out)[: len(STAGES)] == list(STAGES)
+    assert out["wait_for_sources"]["p50"] == pytest.approx(18.0)
+    assert out["update"]["max"] == pytest.approx(38.0)
+    assert out["sets_to_monitor"] == {"p50": 6.0, "p95": pytest.approx(7.8), "max": 8.0, "count": 3}
+    assert out["released_by"] == {"complete": 20}
+
+    base = sc.load(bm.DEFAULT_SCENARIO)
+    settings = bm.Settings(seconds=20.0, warmup=4.0, sample_every=1.0)
+    scenario = bm.bench_scenario(base, settings, "tcp/127.0.0.1:1234")
+    results = analysis.analyse(
+        warmup=settings.warmup,
+        scenario=scenario,
+        samples=[],
+        events=[],
+        started_at=None,
+        world_done_at=None,
+        latencies_ms=[30.0] * 10,
+        final_traffic=None,
+        summary={"fusion": {"stats": {"update_ms": {"p50": 4.0}, "stages_ms": stages}}},
+        sets_transit_ms=[4.0, 6.0, 8.0],
+    )
+    assert results["latency_ms"]["stages"] == out
+    machine = {"cpus": 2, "loadavg_at_start": None}
+    table = analysis.markdown(
+        {**results, "scenario": analysis.describe(scenario), "machine": machine}
+    )
+    assert "where the time goes (ms, whole run; released: complete 20)" in table
+    assert "| wait_for_sources | 18.0 | 18.0 | 18.0 |" in table
+    assert "| sets_to_monitor | 6.0 | 7.8 | 8.0 |" in table
 
 
 # --------------------------------------------------------------------------------------
@@ -250,6 +299,14 @@ def test_quick_run_writes_consistent_results(tmp_path):
     assert 0 < lat["steady"]["count"] <= lat["all"]["count"]
     assert _finite(lat["update_ms"]["p50"]) and lat["update_ms"]["p50"] > 0
     assert lat["p95_beyond_update"] == pytest.approx(lat["steady"]["p95"] - lat["update_ms"]["p50"])
+    stages = lat["stages"]
+    for name in (*STAGES, "sets_to_monitor"):  # every stage measured, in pipeline order
+        row = stages[name]
+        assert row["count"] > 0 and all(_finite(row[k]) for k in ("p50", "p95", "max")), name
+        assert row["p50"] <= row["p95"] <= row["max"], name
+    assert sum(stages["released_by"].values()) == stages["update"]["count"]
+    # the fusion's part of a source's latency is below the monitor's whole latency
+    assert stages["in_fusion"]["p50"] <= lat["all"]["p50"]
 
     # Traffic
     assert set(r["traffic"]) == {"truth", "observations", "fixes", "sets"}  # no drifter here
