@@ -59,9 +59,9 @@ def _batch(S: ModuleType, rng: np.random.Generator, n: int, shuffled: bool = Fal
     )
 
 
-def _sets(S: ModuleType, rng: np.random.Generator, n: int) -> Any:
-    positions = rng.uniform(0, 2, (n, 2))
-    positions[rng.random(n) < 0.1] = np.nan  # particles no one saw lately
+def _sets(S: ModuleType, rng: np.random.Generator, n: int, positions: bool = True) -> Any:
+    xy = rng.uniform(0, 2, (n, 2))
+    xy[rng.random(n) < 0.1] = np.nan  # particles no one saw lately
     return S.CoherentSets(
         t=12.5,
         step=125,
@@ -73,7 +73,7 @@ def _sets(S: ModuleType, rng: np.random.Generator, n: int) -> Any:
         stamp=1_700_000_000.25,
         source_stamps={f"observer/o{i}": 1_700_000_000.1 for i in range(4)}
         | {"glider/g1": 1_700_000_000.0, "glider/g2": 1_700_000_000.0},
-        positions=positions,
+        positions=xy if positions else None,
     )
 
 
@@ -130,6 +130,8 @@ CASES: dict[str, tuple[int, Builder]] = {
     "observation_batch": (LARGE, lambda S, rng: _batch(S, rng, LARGE)),
     "observation_batch_shuffled": (LARGE, lambda S, rng: _batch(S, rng, LARGE, shuffled=True)),
     "coherent_sets": (LARGE, lambda S, rng: _sets(S, rng, LARGE)),
+    # the same sets without positions: what publishing labels alone would cost
+    "coherent_sets_labels_only": (LARGE, lambda S, rng: _sets(S, rng, LARGE, positions=False)),
     "sets_reply": (
         LARGE,
         lambda S, rng: S.SetsReply(sets=_sets(S, rng, LARGE), labels=rng.integers(0, 8, 256)),
