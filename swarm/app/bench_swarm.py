@@ -58,6 +58,7 @@ class Settings:
     observers: int | None = None  # keep the first N observers (None: all)
     gliders: int | None = None  # keep the first N gliders (None: all)
     quick: bool = False
+    no_shm: bool = False  # every process with --no-shm (payloads over TCP, as between hosts)
 
     @classmethod
     def quick_run(cls, **overrides: Any) -> Settings:
@@ -95,7 +96,8 @@ def bench_scenario(base: Scenario, settings: Settings, endpoint: str) -> Scenari
 
     world.steps = round(seconds * rate); the hard cap on the run is 1.5 x seconds + 30 s
     (a loaded world runs its clock slower than ``rate``; the run normally ends as soon as
-    the fusion has fused the last step).
+    the fusion has fused the last step). ``settings.no_shm`` adds ``--no-shm`` to every
+    process's zenoh arguments.
     """
     if base.world is None:
         raise ValueError(f"scenario {base.name!r} has no [world]")
@@ -119,6 +121,8 @@ def bench_scenario(base: Scenario, settings: Settings, endpoint: str) -> Scenari
         until="done",
         duration=1.5 * settings.seconds + 30.0,
     )
+    if settings.no_shm and "--no-shm" not in scenario.zenoh_args:
+        scenario = dataclasses.replace(scenario, zenoh_args=(*scenario.zenoh_args, "--no-shm"))
     return scenario.with_router(endpoint)
 
 
@@ -378,6 +382,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--router", metavar="ENDPOINT", help="router endpoint (default: a free port)"
     )
     parser.add_argument(
+        "--no-shm",
+        action="store_true",
+        help="every process with --no-shm: payloads over TCP as between hosts, no shared "
+        "memory (default: shared memory on one host)",
+    )
+    parser.add_argument(
         "--warmup", type=float, default=None, help="seconds excluded at the start (10; quick 2)"
     )
     parser.add_argument(
@@ -389,7 +399,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
-    overrides = {
+    overrides: dict[str, Any] = {
         k: v
         for k, v in (
             ("seconds", args.seconds),
@@ -398,6 +408,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         )
         if v is not None
     }
+    if args.no_shm:
+        overrides["no_shm"] = True
     return Settings.quick_run(**overrides) if args.quick else Settings(**overrides)
 
 

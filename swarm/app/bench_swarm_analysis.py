@@ -442,6 +442,7 @@ def describe(scenario: Scenario) -> dict[str, Any]:
         "gliders": [g.id for g in scenario.gliders],
         "coverage": coverage(scenario),
         "router": scenario.router_endpoint,
+        "shared_memory": "--no-shm" not in scenario.zenoh_args,
     }
 
 
@@ -482,7 +483,8 @@ def markdown(results: Mapping[str, Any]) -> str:
     lines = [
         f"{s['particles']:,} particles ({s['flow']}), {_n(len(s['observers']), 'observer')} "
         f"(covering {fmt(100 * (s['coverage'] or 0), '.0f')}% of the box), "
-        f"{_n(len(s['gliders']), 'glider')}, {s['steps']} steps at {s['rate_hz']:g} Hz; "
+        f"{_n(len(s['gliders']), 'glider')}, {s['steps']} steps at {s['rate_hz']:g} Hz"
+        f"{'' if s.get('shared_memory', True) else ', no shared memory (--no-shm)'}; "
         f"steady part from {results['windows_s']['warmup']:g} s; "
         f"{results['machine']['cpus']} CPUs, load {results['machine']['loadavg_at_start']}",
         "",

@@ -204,12 +204,9 @@ class Soak:
             particles=settings.particles,
             observers=settings.observers,
             gliders=settings.gliders,
+            no_shm=settings.no_shm,
         )
         self.scenario = benchmark.bench_scenario(base, bench, benchmark.free_endpoint())
-        if settings.no_shm and "--no-shm" not in self.scenario.zenoh_args:
-            self.scenario = dataclasses.replace(
-                self.scenario, zenoh_args=(*self.scenario.zenoh_args, "--no-shm")
-            )
         self._tmp = Path(tempfile.mkdtemp(prefix="swarm-soak-"))
         self.stats_file = self._tmp / "fusion.json"
         plans = scenario_mod.plan(self.scenario, stats_file=self.stats_file)

@@ -149,6 +149,18 @@ def test_bench_scenario_quick_sizes():
     assert 0.5 < analysis.coverage(full) < 1.0  # overlapping, not covering everything
 
 
+def test_no_shm_reaches_every_process_and_the_table():
+    base = sc.load(bm.DEFAULT_SCENARIO)
+    plain = bm.bench_scenario(base, bm.Settings(), "tcp/127.0.0.1:1234")
+    apart = bm.bench_scenario(base, bm.Settings(no_shm=True), "tcp/127.0.0.1:1234")
+    assert "--no-shm" not in plain.zenoh_args and "--no-shm" in apart.zenoh_args
+    assert analysis.describe(plain)["shared_memory"] is True
+    assert analysis.describe(apart)["shared_memory"] is False
+    plans = sc.plan(apart)
+    assert plans and all("--no-shm" in p.argv for p in plans), plans
+    assert not any("--no-shm" in p.argv for p in sc.plan(plain))
+
+
 def test_settings_are_checked():
     with pytest.raises(ValueError, match="warmup"):
         bm.Settings(seconds=5.0, warmup=5.0)
