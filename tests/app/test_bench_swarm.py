@@ -149,6 +149,23 @@ def test_bench_scenario_quick_sizes():
     assert 0.5 < analysis.coverage(full) < 1.0  # overlapping, not covering everything
 
 
+def test_the_monitor_times_the_sets_own_transit():
+    import numpy as np
+
+    from swarm.app.evaluation import Recorder
+    from swarm.wire import schemas
+
+    sets = schemas.CoherentSets(
+        t=1.0, step=2, ids=np.arange(3), labels=np.array([0, 1, 0]),
+        eigenvalues=np.array([1.0, 0.9]), n_sets=2, n_observed=3, stamp=100.0,
+        source_stamps={"observer/a": 99.9, "glider/g": 99.95},
+    )  # fmt: skip
+    recorder = Recorder()
+    recorder.add_sets(sets, received=100.01)
+    assert recorder.latencies_ms() == pytest.approx([110.0, 60.0])
+    assert recorder.sets_transit_ms() == pytest.approx([10.0])
+
+
 def test_no_shm_reaches_every_process_and_the_table():
     base = sc.load(bm.DEFAULT_SCENARIO)
     plain = bm.bench_scenario(base, bm.Settings(), "tcp/127.0.0.1:1234")
