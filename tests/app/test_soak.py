@@ -128,3 +128,17 @@ def test_attack_windows_are_judged_by_their_bar():
     # The table shows every row and says which did not hold.
     text = "\n".join(soak_analysis._attack_lines(out))
     assert text.count("| NO") == 2 and "garbage_flood" in text and "0.050" in text
+
+
+@pytest.mark.parametrize("no_shm", [False, True])
+def test_no_shm_reaches_every_soaked_process(no_shm):
+    import io
+    import shutil
+
+    from swarm.app import bench_swarm
+    from swarm.app import scenario as scenario_mod
+
+    base = scenario_mod.load(bench_swarm.DEFAULT_SCENARIO)
+    run = soak.Soak(base, SoakSettings(minutes=1, no_shm=no_shm), io.StringIO())
+    shutil.rmtree(run._tmp, ignore_errors=True)  # made for a run that never starts
+    assert all(("--no-shm" in p.argv) == no_shm for p in run.plans.values())
