@@ -38,6 +38,7 @@ STAGES: Mapping[str, str] = {
 }
 STAGE_HISTORY = 20_000  # samples kept per stage (the percentiles are of these)
 MAX_OPEN = 256  # world times stamped but not finished (late, skipped, dropped ones pruned)
+MAX_PER_TIME = 64  # messages stamped per world time (more: a flood, not another source)
 
 
 @dataclass
@@ -58,16 +59,27 @@ class StageClock:
     Call :meth:`arrived` per message, :meth:`released` when its snapshot leaves the
     assembler and :meth:`finished` once its sets are published; a time that is never
     finished (a reference, a skipped or stale snapshot, a late message) is forgotten when
-    a later time finishes, or when more than ``max_open`` are open. Only times stamped
+    a later time finishes, or when more than ``max_open`` are open; at most
+    ``max_per_time`` messages of one time are stamped (memory stays bounded whatever
+    the senders send). Only times stamped
     from the first message on give samples (a replayed history does not).
     """
 
-    def __init__(self, history: int = STAGE_HISTORY, max_open: int = MAX_OPEN):
-        if history < 1 or max_open < 1:
-            raise ValueError(f"history and max_open must be positive, got {history}, {max_open}")
+    def __init__(
+        self,
+        history: int = STAGE_HISTORY,
+        max_open: int = MAX_OPEN,
+        max_per_time: int = MAX_PER_TIME,
+    ):
+        if min(history, max_open, max_per_time) < 1:
+            raise ValueError(
+                "history, max_open and max_per_time must be positive, got "
+                f"{history}, {max_open}, {max_per_time}"
+            )
         self._lock = threading.Lock()
         self._open: OrderedDict[int, _Times] = OrderedDict()
         self._max_open = max_open
+        self._max_per_time = max_per_time
         self._finished_key: int | None = None
         self._samples: dict[str, deque[float]] = {n: deque(maxlen=history) for n in STAGES}
         self._released_by: Counter[str] = Counter()
@@ -83,8 +95,8 @@ class StageClock:
                 times = self._open[key] = _Times()
                 while len(self._open) > self._max_open:
                     self._open.popitem(last=False)
-            if times.released is not None:
-                return  # came after the release: not part of that snapshot
+            if times.released is not None or len(times.arrivals) >= self._max_per_time:
+                return  # after the release (not part of that snapshot), or a flood
             times.arrivals.append((stamp, arrived))
             times.decode.append(enqueued - arrived)
             times.first = enqueued if times.first is None else min(times.first, enqueued)

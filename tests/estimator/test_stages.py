@@ -118,7 +118,19 @@ def test_threads_stamping_at_once_lose_nothing():
     assert s["wait_for_sources"]["max"] == pytest.approx(3.0)
 
 
-@pytest.mark.parametrize("history,max_open", [(0, 1), (1, 0)])
-def test_bad_sizes_are_refused(history, max_open):
+def test_a_flood_of_one_time_is_stamped_only_so_far():
+    clock = StageClock(max_per_time=3)
+    for i in range(1000):
+        clock.arrived(9, 0.0, 0.001 * i, 0.001 * i)
+    clock.released(9, 2.0, "complete")
+    clock.finished(9, 2.1, 2.2, 2.3)
+    s = clock.summary()
+    assert s["source_to_fusion"]["count"] == 3
+    assert s["wait_for_sources"]["max"] == pytest.approx(2.0)  # the first three only
+
+
+@pytest.mark.parametrize("sizes", [(0, 1, 1), (1, 0, 1), (1, 1, 0)])
+def test_bad_sizes_are_refused(sizes):
+    history, max_open, max_per_time = sizes
     with pytest.raises(ValueError, match="must be positive"):
-        StageClock(history=history, max_open=max_open)
+        StageClock(history=history, max_open=max_open, max_per_time=max_per_time)
