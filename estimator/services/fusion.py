@@ -42,6 +42,7 @@ from estimator.services.resume import SequenceGaps, Sourced, fetch_history, repl
 from estimator.stages import StageClock
 from swarm.wire import keys, roles, schemas
 from swarm.wire.budgets import SourceBudgets
+from swarm.wire.deferred import Deferred
 from swarm.wire.guard import GuardedSubscriber
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
@@ -105,6 +106,7 @@ class FusionService:
         self._live_lock = threading.Lock()
         self._live: dict[str, None] = {}  # in the order they joined
         self._leaving: dict[str, tuple[object, float]] = {}  # leaves waiting out LEAVE_GRACE
+        self._deferred = Deferred("fusion leaves")  # one thread for them all
         self._seen: set[str] = set()
         self._reported: set[str] = set()  # sources that sent data (the assembler thread's)
         self._presence_ignored = 0  # tokens beyond MAX_LIVE_SOURCES
@@ -244,6 +246,7 @@ class FusionService:
     def close(self) -> None:
         undeclare(*reversed(self._declared))
         self._declared.clear()
+        self._deferred.close()
         if self._watcher is not None:
             self._watcher.close()
         # In pipeline order, so that no thread feeds a queue that is being stopped.
@@ -350,9 +353,7 @@ class FusionService:
                 del self._leaving[source]
             self._live_changed(process, joined=False)
 
-        timer = threading.Timer(LEAVE_GRACE, apply)
-        timer.daemon = True
-        timer.start()
+        self._deferred.call_later(LEAVE_GRACE, apply)
 
     def _live_changed(self, process: Any, joined: bool) -> None:
         if process.role not in self._sources:

@@ -27,6 +27,9 @@ ATTACK_S = 6.0  # then this long under attack
 TAIL_STEPS = 60  # then 3 s of quiet again
 STEPS = QUIET_STEPS + int(ATTACK_S * RATE) + TAIL_STEPS
 FLOODER = REPO_ROOT / "tests" / "support" / "flood.py"
+# World time after the attack's end that still counts as the attack: what it leaves
+# behind (1,000 tokens leaving as it ends) must not hide in the quiet window.
+AFTERMATH = 2.0
 # A latency floor: on an idle run p95 can be a few ms, and twice a few ms is noise.
 LATENCY_FLOOR_S = 0.05
 
@@ -111,13 +114,14 @@ def run_attack(router, start_process, open_client, tmp_path, attack: list[str], 
     world.wait_for_line("world done", TIMEOUT)
     last = round(STEPS * DT - 0.5, 6)  # (the last sets may be lost on the way: "drop")
     latencies.wait_for_t(last)
-    before, after = (1.0, attack_from - 0.5), (attack_until + 1.0, last)
+    until = attack_until + AFTERMATH
+    before, after = (1.0, attack_from - 0.5), (until, last)
     quiet = (
         world_times(*before) + world_times(*after),
         latencies.window(*before) + latencies.window(*after),
     )
-    attacked = (world_times(attack_from, attack_until), latencies.window(attack_from, attack_until))
-    print(f"attack {attack}: {done.group(0)}; t in ({attack_from:g}, {attack_until:g}]")
+    attacked = (world_times(attack_from, until), latencies.window(attack_from, until))
+    print(f"attack {attack}: {done.group(0)}; t in ({attack_from:g}, {until:g}]")
     if os.environ.get("FLOOD_DEBUG"):  # the latencies by world time, and the guard's lines
         print(sorted((t, round(lat * 1e3)) for t, lat in latencies.by_t.items()))
         print([line for line in fusion.output.splitlines() if "swarm.wire.guard" in line])
