@@ -39,8 +39,10 @@ from estimator.services.limits import (
 )
 from estimator.services.limits import query_budgets as query_budgets_
 from estimator.services.resume import SequenceGaps, Sourced, fetch_history, replay_plan
+from estimator.stages import StageClock
 from swarm.wire import keys, roles, schemas
 from swarm.wire.budgets import SourceBudgets
+from swarm.wire.deferred import Deferred
 from swarm.wire.guard import GuardedSubscriber
 from swarm.wire.mailbox import drain
 from swarm.wire.presence import PresenceWatcher, declare_presence, live_processes
@@ -108,12 +110,14 @@ class FusionService:
         self._live_lock = threading.Lock()
         self._live: dict[str, None] = {}  # in the order they joined
         self._leaving: dict[str, tuple[object, float]] = {}  # leaves waiting out LEAVE_GRACE
+        self._deferred = Deferred("fusion leaves")  # one thread for them all
         self._seen: set[str] = set()
         self._reported: set[str] = set()  # sources that sent data (the assembler thread's)
         self._presence_ignored = 0  # tokens beyond MAX_LIVE_SOURCES
         self._presence_lines = LogThrottle(warn_interval, burst=10)
         self._live_version = 0
         self._counts: Counter[str] = Counter()
+        self.stages = StageClock()  # where each update's latency goes (estimator.stages)
         self._fused_generation: int | None = None
         self._started = time.monotonic()
         self._threads: list[threading.Thread] = []
@@ -256,6 +260,7 @@ class FusionService:
     def close(self) -> None:
         undeclare(*reversed(self._declared))
         self._declared.clear()
+        self._deferred.close()
         if self._watcher is not None:
             self._watcher.close()
         # In pipeline order, so that no thread feeds a queue that is being stopped.
@@ -289,6 +294,7 @@ class FusionService:
 
     def _sample_callback(self, role: str, source: roles.Source):
         def on_sample(sample: Any) -> None:
+            arrived = time.time()
             key = str(sample.key_expr)
             try:
                 message = decode_source(source, key, sample.payload)
@@ -307,6 +313,10 @@ class FusionService:
                     if self._heard is not None:
                         self._heard.add(sender)
                         self._heard_cond.notify_all()
+            try:  # before the put: the assembler may release its time at once
+                self.stages.arrived(time_key(message.t), message.stamp, arrived, time.time())
+            except Rejected:
+                pass  # a time beyond MAX_TIME: the assembler refuses it
             try:
                 self._inbox.put_nowait((sender, message))
             except queue.Full:
@@ -357,9 +367,7 @@ class FusionService:
                 del self._leaving[source]
             self._live_changed(process, joined=False)
 
-        timer = threading.Timer(LEAVE_GRACE, apply)
-        timer.daemon = True
-        timer.start()
+        self._deferred.call_later(LEAVE_GRACE, apply)
 
     def _live_changed(self, process: Any, joined: bool) -> None:
         if process.role not in self._sources:
@@ -437,7 +445,9 @@ class FusionService:
                 except Exception:
                     log.exception("assembler failed on a message; going on")
                     self._counts["assembler_errors"] += 1
+            now = time.time()
             for snapshot in released:
+                self.stages.released(time_key(snapshot.t), now, snapshot.released_by)
                 self._submit(snapshot)
 
     def _replay_history(self, messages: list[Sourced], what: str = "history replayed") -> int:
@@ -538,6 +548,7 @@ class FusionService:
             with self._lock:
                 self._counts["stale"] += 1
             return
+        started = time.time()
         try:
             sets = self.fuser.fuse(snapshot)
         except ValueError as exc:
@@ -558,7 +569,9 @@ class FusionService:
                 ", ".join(snapshot.source_stamps),
             )
         elif sets is not None:  # a shard's fuser hands its snapshots on, publishing none
+            done = time.time()
             self._publisher.put(sets.to_bytes())
+            self.stages.finished(time_key(snapshot.t), started, done, time.time())
             with self._lock:
                 self._counts["updates_published"] += 1
             log.debug(
@@ -671,6 +684,7 @@ class FusionService:
             },
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
             "update_ms": self.fuser.update_summary(),
+            "stages_ms": self.stages.summary(),
             "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),
             "resumed": None
             if self._resume is None
