@@ -33,6 +33,10 @@ TARGETS: dict[str, tuple[str, str]] = {
         "estimator.set_count_bench",
         'the set count n_sets="auto" chooses over time, per flow, beside the known count',
     ),
+    "coverage": (
+        "swarm.app.bench_coverage",
+        "static vs adaptive observers, the same field-of-view area: ARI over time, unseen",
+    ),
     "schemas": (
         "swarm.app.bench_schemas",
         "encode and decode time of every wire message, 20,000 particles and small",

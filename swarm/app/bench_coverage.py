@@ -1,0 +1,367 @@
+"""`swarm bench coverage`: static vs adaptive aerial observers with the same field-of-view
+area, scored against the estimate that sees every particle.
+
+Protocol, per flow (the double gyre and the Bickley jet with the settings of Table I,
+estimator/table1.py, at fewer particles):
+
+- the particles are advected over the paper's horizon at the paper's snapshot step; their
+  positions at t = 0 are known for all of them (the seeding: the estimator's reference);
+- four observers whose rectangles together cover at most ``COVERAGE`` of the domain: the
+  static arm keeps them at the centres of the domain's quadrants (today's layout, shrunk to
+  that area); the adaptive arm starts there and flies them with robots.coverage (need map
+  from the latest estimate's confidence and labels and from the time each particle was last
+  seen; claims shared between the four so they do not converge);
+- after every snapshot the online estimator is given the positions of the particles inside
+  some field of view and NaN for the others; its labels are scored (adjusted Rand index)
+  against those of the same estimator given every particle at that snapshot (the
+  full-observation truth);
+- reported: the ARI over time, at the end and averaged over the last tenth of the run, the
+  particles never seen, and the target of issue 14: the adaptive arm reaches the static
+  arm's final ARI in half the horizon, or ends at least ``GAIN`` higher. When it does not,
+  the JSON says by how much it missed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimator.table1 import FLOW_TITLES, FLOW_UNITS, FULL_CASES, Case, advected, scores
+from robots import coverage
+from swarm.wire.jsonio import write_json
+
+log = logging.getLogger(__name__)
+
+COVERAGE = 0.30
+"""Largest fraction of the domain the observers see together at any time."""
+OBSERVERS = (2, 2)
+"""Columns x rows of the static layout (one observer per quadrant, as deploy/ has it)."""
+GAIN = 0.1
+"""The other half of the target: the adaptive arm's final ARI this much above static's."""
+ARMS = ("static", "adaptive")
+
+
+@dataclass(frozen=True)
+class CoverageCase:
+    """One flow: Table I's case at a particle count, the observers' limits and the grid."""
+
+    case: Case
+    max_speed: float  # domain units per time unit
+    max_turn_rate: float  # rad per time unit
+    grid: tuple[int, int]  # candidate centres, nx x ny
+    stale_time: float  # time units: a particle unseen this long is 63% stale
+    reach_time: float  # time units of travel that halve a target's score
+
+    def motion(self) -> coverage.Motion:
+        """Each of the four rectangles: 1/4 of COVERAGE of the domain, the domain's aspect;
+        endurance: the whole horizon (stated, not modelled as a drain)."""
+        (x0, x1), (y0, y1) = self.case.flow().bounds
+        area = COVERAGE * (x1 - x0) * (y1 - y0) / (OBSERVERS[0] * OBSERVERS[1])
+        aspect = (x1 - x0) / (y1 - y0)
+        return coverage.Motion(
+            width=math.sqrt(area * aspect),
+            height=math.sqrt(area / aspect),
+            max_speed=self.max_speed,
+            max_turn_rate=self.max_turn_rate,
+            endurance=self.case.horizon,
+        )
+
+
+CASES = {
+    # Double gyre: domain 2 x 1, time nondimensional; the observer crosses the domain in 4
+    # time units (the flow's top speed is pi A = 0.79) and turns half a circle per unit.
+    "double_gyre": CoverageCase(
+        replace(FULL_CASES["double_gyre"], particles="uniform:4000"),
+        max_speed=0.5,
+        max_turn_rate=math.pi,
+        grid=(40, 20),
+        stale_time=2.0,
+        reach_time=2.0,
+    ),
+    # Bickley jet: domain 20 Mm x 6 Mm, time in days; 2.5 Mm/day (29 m/s, the jet's core
+    # runs at 5.4 Mm/day) and half a circle per day.
+    "bickley_jet": CoverageCase(
+        replace(FULL_CASES["bickley_jet"], particles="grid:120:36"),
+        max_speed=2.5,
+        max_turn_rate=math.pi,
+        grid=(80, 24),
+        stale_time=4.0,
+        reach_time=4.0,
+    ),
+}
+QUICK_PARTICLES = {"double_gyre": "uniform:800", "bickley_jet": "grid:48:15"}
+
+
+def quick(case: CoverageCase) -> CoverageCase:
+    """Tests and CI: fewer particles and a snapshot every 0.5 time units."""
+    small = replace(case.case, particles=QUICK_PARTICLES[case.case.name], dt=0.5)
+    return replace(case, case=small)
+
+
+def full_observation(case: Case, trajectory: np.ndarray) -> np.ndarray:
+    """(snapshots - 1, n) labels of the estimator given every particle at every snapshot."""
+    estimator = case.estimator("online")
+    estimator.partial_fit(trajectory[0])
+    rows = np.empty((len(trajectory) - 1, trajectory.shape[1]), dtype=np.int16)
+    for i, snapshot in enumerate(trajectory[1:]):
+        rows[i] = estimator.partial_fit(snapshot).labels_
+    return rows
+
+
+def run_arm(
+    setup: CoverageCase,
+    arm: str,
+    times: np.ndarray,
+    trajectory: np.ndarray,
+    truth: np.ndarray,
+) -> dict[str, Any]:
+    """One arm over the run: ARI per snapshot, particles never seen, the observers' path."""
+    case = setup.case
+    flow = case.flow()
+    bounds, period_x = flow.bounds, flow.period[0]
+    motion = setup.motion()
+    grid = coverage.Grid(bounds, *setup.grid)
+    weights = coverage.NeedWeights(stale_time=setup.stale_time)
+    policy = coverage.Policy(reach_time=setup.reach_time)
+    neighbours = coverage.neighbour_index(trajectory[0])
+
+    states = [coverage.ViewState(x, y) for x, y in coverage.static_layout(bounds, motion, *OBSERVERS)]
+    targets = [s.centre for s in states]
+    n = trajectory.shape[1]
+    last_seen = np.full(n, -np.inf)
+    last_position = trajectory[0].copy()
+    estimator = case.estimator("online")
+    estimator.partial_fit(trajectory[0])
+    confidence = labels = None
+    ari = np.empty(len(times) - 1)
+    seen_fraction = np.empty(len(times) - 1)
+    path = np.empty((len(times) - 1, len(states), 2))
+    for i in range(1, len(times)):
+        dt = times[i] - times[i - 1]
+        if arm == "adaptive":
+            age = times[i - 1] - last_seen
+            boundary = None if labels is None else coverage.boundary_fraction(labels, neighbours)
+            need = coverage.particle_need(confidence, age, boundary, weights)
+            window = coverage.window_scores(
+                coverage.need_map(last_position, need, grid, period_x), grid, motion, period_x
+            )
+            for k, state in enumerate(states):
+                claims = np.array([t for j, t in enumerate(targets) if j != k])
+                targets[k] = coverage.choose_target(
+                    state, window, grid, motion, claims, policy, period_x
+                )
+                states[k] = coverage.step_towards(state, targets[k], motion, dt, bounds, period_x)
+        seen = np.zeros(n, dtype=bool)
+        for state in states:
+            if coverage.aloft(state, motion):
+                seen |= coverage.inside(trajectory[i], state.centre, motion, period_x)
+        snapshot = np.where(seen[:, None], trajectory[i], np.nan)
+        last_seen[seen] = times[i]
+        last_position[seen] = trajectory[i][seen]
+        if seen.any():  # a snapshot that sees nothing says nothing: no update
+            estimator.partial_fit(snapshot)
+        labels, confidence = estimator.labels_, estimator.confidence_
+        ari[i - 1] = scores(truth[i - 1], labels)[0]
+        seen_fraction[i - 1] = seen.mean()
+        path[i - 1] = [s.centre for s in states]
+    return {
+        "ari": ari,
+        "seen_fraction": seen_fraction,
+        "never_seen": int(np.isneginf(last_seen).sum()),
+        "path": path,
+    }
+
+
+def reach_time(times: np.ndarray, ari: np.ndarray, level: float) -> float | None:
+    """The first snapshot time at which ``ari`` reaches ``level`` (None: never)."""
+    hit = np.flatnonzero(ari >= level - 1e-12)
+    return None if hit.size == 0 else float(times[hit[0]])
+
+
+def verdict(times: np.ndarray, static: np.ndarray, adaptive: np.ndarray) -> dict[str, Any]:
+    """The target of issue 14 on one flow, and by how much it was missed."""
+    horizon = float(times[-1])
+    level = float(static[-1])
+    reached = reach_time(times, adaptive, level)
+    gain = float(adaptive[-1] - static[-1])
+    in_half = reached is not None and reached <= horizon / 2
+    return {
+        "static_final": level,
+        "adaptive_final": float(adaptive[-1]),
+        "gain": gain,
+        "adaptive_reaches_static_final_at": reached,
+        "static_reaches_own_final_at": reach_time(times, static, level),
+        "reached_in_half_the_horizon": in_half,
+        "gained_at_least": GAIN,
+        "gain_met": gain >= GAIN,
+        "met": in_half or gain >= GAIN,
+        "gain_short_by": max(0.0, GAIN - gain),
+        "time_over_half_horizon": None if reached is None else reached - horizon / 2,
+    }
+
+
+def run_flow(setup: CoverageCase) -> dict[str, Any]:
+    started = time.perf_counter()
+    case = setup.case
+    times, trajectory = advected(case)
+    truth = full_observation(case, trajectory)
+    arms = {arm: run_arm(setup, arm, times, trajectory, truth) for arm in ARMS}
+    motion = setup.motion()
+    (x0, x1), (y0, y1) = case.flow().bounds
+    tail = times[1:] >= times[-1] - 0.1 * case.horizon - 1e-9
+    return {
+        "particles": int(trajectory.shape[1]),
+        "particle_layout": case.particles,
+        "horizon": case.horizon,
+        "dt": case.dt,
+        "n_sets": case.n_sets,
+        "units": dict(zip(("length", "time"), FLOW_UNITS[case.name], strict=True)),
+        "observers": OBSERVERS[0] * OBSERVERS[1],
+        "fov": {"width": motion.width, "height": motion.height},
+        "fov_area_fraction": OBSERVERS[0] * OBSERVERS[1] * motion.area / ((x1 - x0) * (y1 - y0)),
+        "max_speed": motion.max_speed,
+        "max_turn_rate": motion.max_turn_rate,
+        "endurance": motion.endurance,
+        "stale_time": setup.stale_time,
+        "reach_time": setup.reach_time,
+        "times": times[1:],
+        "arms": {
+            arm: {
+                "ari": result["ari"],
+                "final_ari": float(result["ari"][-1]),
+                "mean_ari_last_tenth": float(result["ari"][tail].mean()),
+                "mean_ari": float(result["ari"].mean()),
+                "never_seen": result["never_seen"],
+                "never_seen_fraction": result["never_seen"] / trajectory.shape[1],
+                "mean_seen_fraction": float(result["seen_fraction"].mean()),
+                "path": result["path"],
+            }
+            for arm, result in arms.items()
+        },
+        "target": verdict(times[1:], arms["static"]["ari"], arms["adaptive"]["ari"]),
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def run_benchmark(names: tuple[str, ...], *, quick_size: bool, seed: int) -> dict[str, Any]:
+    flows = {}
+    for name in names:
+        setup = quick(CASES[name]) if quick_size else CASES[name]
+        setup = replace(setup, case=replace(setup.case, seed=seed))
+        log.info("%s: %s particles", name, setup.case.particles)
+        flows[name] = run_flow(setup)
+    return {
+        "coverage": COVERAGE,
+        "quick": quick_size,
+        "seed": seed,
+        "truth": "the same online estimator given every particle at every snapshot",
+        "target": (
+            f"adaptive reaches static's final ARI by half the horizon, or ends at least "
+            f"{GAIN} ARI higher"
+        ),
+        "flows": flows,
+    }
+
+
+def table(results: dict[str, Any]) -> str:
+    lines = [
+        "| flow | arm | final ARI | mean ARI, last tenth | never seen | seen per snapshot |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for name, flow in results["flows"].items():
+        for arm in ARMS:
+            a = flow["arms"][arm]
+            lines.append(
+                f"| {FLOW_TITLES[name]} | {arm} | {a['final_ari']:.3f} | "
+                f"{a['mean_ari_last_tenth']:.3f} | {a['never_seen']} of {flow['particles']} | "
+                f"{a['mean_seen_fraction']:.1%} |"
+            )
+    lines.append("")
+    for name, flow in results["flows"].items():
+        t = flow["target"]
+        unit = flow["units"]["time"] or "time units"
+        reached = t["adaptive_reaches_static_final_at"]
+        lines.append(
+            f"{FLOW_TITLES[name]}: target {'MET' if t['met'] else 'MISSED'}: adaptive reaches "
+            f"static's final ARI {t['static_final']:.3f} at "
+            f"{'never' if reached is None else f'{reached:g} {unit}'} (half the horizon: "
+            f"{flow['horizon'] / 2:g}); final gain {t['gain']:+.3f} (needed {GAIN:+.1f})"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def figure(results: dict[str, Any], path: Path) -> None:
+    """ARI against the full-observation truth over time, static vs adaptive, per flow."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    flows = results["flows"]
+    fig, axes = plt.subplots(1, len(flows), figsize=(5.5 * len(flows), 3.6), squeeze=False)
+    colours = {"static": "#7f7f7f", "adaptive": "#1f77b4"}
+    for ax, (name, flow) in zip(axes.flat, flows.items(), strict=True):
+        times = np.asarray(flow["times"])
+        for arm in ARMS:
+            a = flow["arms"][arm]
+            ax.plot(times, a["ari"], color=colours[arm], lw=1.4,
+                    label=f"{arm} (never seen: {a['never_seen']})")  # fmt: skip
+        ax.axhline(flow["target"]["static_final"], color="#d62728", ls=":", lw=1.0,
+                   label="static final ARI")  # fmt: skip
+        ax.axvline(flow["horizon"] / 2, color="#2ca02c", ls="--", lw=1.0, label="half horizon")
+        unit = flow["units"]["time"] or "nondimensional"
+        ax.set_xlabel(f"time ({unit})")
+        ax.set_ylabel("ARI vs full observation (unitless)")
+        ax.set_ylim(-0.05, 1.05)
+        verdict_text = "met" if flow["target"]["met"] else "missed"
+        ax.set_title(
+            f"{FLOW_TITLES[name]}: {flow['particles']} particles, 4 observers, "
+            f"{flow['fov_area_fraction']:.0%} of the domain; target {verdict_text}",
+            fontsize=9,
+        )
+        ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, metavar="FILE", help="JSON to write")
+    parser.add_argument(
+        "--figure", type=Path, metavar="FILE", help="PNG of the ARI over time per flow"
+    )
+    parser.add_argument(
+        "--flows",
+        nargs="+",
+        choices=list(CASES),
+        default=list(CASES),
+        metavar="FLOW",
+        help=f"which flows (default: all: {', '.join(CASES)})",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="fewer particles, a snapshot every 0.5 time units: tests and CI (default: off)",
+    )
+    parser.add_argument("--seed", type=int, default=0, metavar="N",
+                        help="particles, landmarks, k-means (default: 0)")  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    results = run_benchmark(tuple(args.flows), quick_size=args.quick, seed=args.seed)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(args.out, results)
+    written = [f"wrote {args.out}"]
+    if args.figure is not None:
+        args.figure.parent.mkdir(parents=True, exist_ok=True)
+        figure(results, args.figure)
+        written.append(f"wrote {args.figure}")
+    print(table(results) + "\n".join(written))
+    return 0
