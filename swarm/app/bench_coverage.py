@@ -46,6 +46,42 @@ OBSERVERS = (2, 2)
 GAIN = 0.1
 """The other half of the target: the adaptive arm's final ARI this much above static's."""
 ARMS = ("static", "adaptive")
+"""The two rows of the issue: today's layout, and the policy with its designed weights."""
+
+
+@dataclass(frozen=True)
+class Arm:
+    """How one arm flies: ``adaptive`` or held at the static layout; the need weights
+    (None: robots.coverage's defaults, 1 each) and where the need is put (``model``: at
+    the particles' positions from the flow model since they were last seen, which in this
+    simulation is the flow itself, so an upper bound; else where they were last seen)."""
+
+    adaptive: bool
+    why: str
+    confidence: float = 1.0
+    boundary: float = 1.0
+    model: bool = False
+
+
+ARM_SETTINGS = {
+    "static": Arm(False, "today's layout: one observer per quadrant, held"),
+    "adaptive": Arm(True, "the policy as designed: confidence, staleness and boundary, 1 each"),
+    "adaptive_no_confidence": Arm(
+        True, "ablation: without the confidence term", confidence=0.0
+    ),
+    "adaptive_model": Arm(
+        True, "ablation: need at the flow model's positions (a perfect model here)", model=True
+    ),
+    "adaptive_model_stale_only": Arm(
+        True,
+        "ablation: flow model's positions, staleness only",
+        confidence=0.0,
+        boundary=0.0,
+        model=True,
+    ),
+}
+"""Every arm the bench runs: the two rows, and ablations that say where the policy's
+strength and weakness come from (chosen after the first measurement: not a held-out test)."""
 
 
 @dataclass(frozen=True)
@@ -117,7 +153,7 @@ def full_observation(case: Case, trajectory: np.ndarray) -> np.ndarray:
 
 def run_arm(
     setup: CoverageCase,
-    arm: str,
+    arm: Arm,
     times: np.ndarray,
     trajectory: np.ndarray,
     truth: np.ndarray,
@@ -128,7 +164,9 @@ def run_arm(
     bounds, period_x = flow.bounds, flow.period[0]
     motion = setup.motion()
     grid = coverage.Grid(bounds, *setup.grid)
-    weights = coverage.NeedWeights(stale_time=setup.stale_time)
+    weights = coverage.NeedWeights(
+        confidence=arm.confidence, boundary=arm.boundary, stale_time=setup.stale_time
+    )
     policy = coverage.Policy(reach_time=setup.reach_time)
     neighbours = coverage.neighbour_index(trajectory[0])
 
@@ -145,12 +183,17 @@ def run_arm(
     path = np.empty((len(times) - 1, len(states), 2))
     for i in range(1, len(times)):
         dt = times[i] - times[i - 1]
-        if arm == "adaptive":
+        if arm.adaptive:
             age = times[i - 1] - last_seen
             boundary = None if labels is None else coverage.boundary_fraction(labels, neighbours)
             need = coverage.particle_need(confidence, age, boundary, weights)
             window = coverage.window_scores(
-                coverage.need_map(last_position, need, grid, period_x), grid, motion, period_x
+                coverage.need_map(
+                    trajectory[i - 1] if arm.model else last_position, need, grid, period_x
+                ),
+                grid,
+                motion,
+                period_x,
             )
             for k, state in enumerate(states):
                 claims = np.array([t for j, t in enumerate(targets) if j != k])
@@ -207,21 +250,33 @@ def verdict(times: np.ndarray, static: np.ndarray, adaptive: np.ndarray) -> dict
     }
 
 
-def run_flow(setup: CoverageCase) -> dict[str, Any]:
+def run_flow(setup: CoverageCase, arms: tuple[str, ...], seeds: tuple[int, ...]) -> dict[str, Any]:
+    """Every arm on one flow for every seed (particles, landmarks and k-means), the ARI
+    curves averaged over seeds; the target is judged on the averaged curves and per seed."""
     started = time.perf_counter()
+    runs: dict[str, list[dict[str, Any]]] = {arm: [] for arm in arms}
+    for seed in seeds:
+        case = replace(setup.case, seed=seed)
+        times, trajectory = advected(case)
+        truth = full_observation(case, trajectory)
+        for arm in arms:
+            runs[arm].append(
+                run_arm(replace(setup, case=case), ARM_SETTINGS[arm], times, trajectory, truth)
+            )
     case = setup.case
-    times, trajectory = advected(case)
-    truth = full_observation(case, trajectory)
-    arms = {arm: run_arm(setup, arm, times, trajectory, truth) for arm in ARMS}
+    n = int(trajectory.shape[1])
     motion = setup.motion()
     (x0, x1), (y0, y1) = case.flow().bounds
-    tail = times[1:] >= times[-1] - 0.1 * case.horizon - 1e-9
-    return {
-        "particles": int(trajectory.shape[1]),
+    times = times[1:]
+    tail = times >= times[-1] - 0.1 * case.horizon - 1e-9
+    curves = {arm: np.array([r["ari"] for r in runs[arm]]) for arm in arms}
+    out: dict[str, Any] = {
+        "particles": n,
         "particle_layout": case.particles,
         "horizon": case.horizon,
         "dt": case.dt,
         "n_sets": case.n_sets,
+        "seeds": list(seeds),
         "units": dict(zip(("length", "time"), FLOW_UNITS[case.name], strict=True)),
         "observers": OBSERVERS[0] * OBSERVERS[1],
         "fov": {"width": motion.width, "height": motion.height},
@@ -231,99 +286,131 @@ def run_flow(setup: CoverageCase) -> dict[str, Any]:
         "endurance": motion.endurance,
         "stale_time": setup.stale_time,
         "reach_time": setup.reach_time,
-        "times": times[1:],
-        "arms": {
-            arm: {
-                "ari": result["ari"],
-                "final_ari": float(result["ari"][-1]),
-                "mean_ari_last_tenth": float(result["ari"][tail].mean()),
-                "mean_ari": float(result["ari"].mean()),
-                "never_seen": result["never_seen"],
-                "never_seen_fraction": result["never_seen"] / trajectory.shape[1],
-                "mean_seen_fraction": float(result["seen_fraction"].mean()),
-                "path": result["path"],
-            }
-            for arm, result in arms.items()
-        },
-        "target": verdict(times[1:], arms["static"]["ari"], arms["adaptive"]["ari"]),
-        "seconds": time.perf_counter() - started,
+        "times": times,
+        "arms": {},
     }
+    for arm in arms:
+        curve = curves[arm]
+        never = [r["never_seen"] for r in runs[arm]]
+        out["arms"][arm] = {
+            "why": ARM_SETTINGS[arm].why,
+            "ari": curve.mean(axis=0),  # the mean over seeds at every snapshot
+            "final_ari": float(curve[:, -1].mean()),
+            "final_ari_per_seed": curve[:, -1],
+            "mean_ari_last_tenth": float(curve[:, tail].mean()),
+            "mean_ari": float(curve.mean()),
+            "never_seen": float(np.mean(never)),
+            "never_seen_per_seed": never,
+            "never_seen_fraction": float(np.mean(never)) / n,
+            "mean_seen_fraction": float(np.mean([r["seen_fraction"].mean() for r in runs[arm]])),
+            "path_first_seed": runs[arm][0]["path"],
+        }
+    if "static" in arms:
+        out["targets"] = {
+            arm: {
+                **verdict(times, curves["static"].mean(axis=0), curves[arm].mean(axis=0)),
+                "met_per_seed": [
+                    verdict(times, s, a)["met"]
+                    for s, a in zip(curves["static"], curves[arm], strict=True)
+                ],
+            }
+            for arm in arms
+            if arm != "static"
+        }
+    out["seconds"] = time.perf_counter() - started
+    return out
 
 
-def run_benchmark(names: tuple[str, ...], *, quick_size: bool, seed: int) -> dict[str, Any]:
+def run_benchmark(
+    names: tuple[str, ...], *, quick_size: bool, seeds: tuple[int, ...], arms: tuple[str, ...]
+) -> dict[str, Any]:
     flows = {}
     for name in names:
         setup = quick(CASES[name]) if quick_size else CASES[name]
-        setup = replace(setup, case=replace(setup.case, seed=seed))
-        log.info("%s: %s particles", name, setup.case.particles)
-        flows[name] = run_flow(setup)
+        log.info("%s: %s particles, seeds %s", name, setup.case.particles, list(seeds))
+        flows[name] = run_flow(setup, arms, seeds)
     return {
         "coverage": COVERAGE,
         "quick": quick_size,
-        "seed": seed,
+        "seeds": list(seeds),
         "truth": "the same online estimator given every particle at every snapshot",
         "target": (
             f"adaptive reaches static's final ARI by half the horizon, or ends at least "
-            f"{GAIN} ARI higher"
+            f"{GAIN} ARI higher (judged on the ARI curves averaged over the seeds)"
         ),
         "flows": flows,
     }
 
 
 def table(results: dict[str, Any]) -> str:
+    """The printed (and docs') table: one row per flow and arm, then the verdicts."""
     lines = [
         "| flow | arm | final ARI | mean ARI, last tenth | never seen | seen per snapshot |",
         "|---|---|---:|---:|---:|---:|",
     ]
     for name, flow in results["flows"].items():
-        for arm in ARMS:
-            a = flow["arms"][arm]
+        for arm, a in flow["arms"].items():
             lines.append(
                 f"| {FLOW_TITLES[name]} | {arm} | {a['final_ari']:.3f} | "
-                f"{a['mean_ari_last_tenth']:.3f} | {a['never_seen']} of {flow['particles']} | "
+                f"{a['mean_ari_last_tenth']:.3f} | {a['never_seen']:g} of {flow['particles']} | "
                 f"{a['mean_seen_fraction']:.1%} |"
             )
     lines.append("")
     for name, flow in results["flows"].items():
-        t = flow["target"]
         unit = flow["units"]["time"] or "time units"
-        reached = t["adaptive_reaches_static_final_at"]
-        lines.append(
-            f"{FLOW_TITLES[name]}: target {'MET' if t['met'] else 'MISSED'}: adaptive reaches "
-            f"static's final ARI {t['static_final']:.3f} at "
-            f"{'never' if reached is None else f'{reached:g} {unit}'} (half the horizon: "
-            f"{flow['horizon'] / 2:g}); final gain {t['gain']:+.3f} (needed {GAIN:+.1f})"
-        )
+        for arm, t in flow.get("targets", {}).items():
+            reached = t["adaptive_reaches_static_final_at"]
+            when = "never" if reached is None else f"{reached:g} {unit}"
+            seeds = sum(t["met_per_seed"])
+            lines.append(
+                f"{FLOW_TITLES[name]}, {arm}: target {'MET' if t['met'] else 'MISSED'}: "
+                f"reaches static's final ARI {t['static_final']:.3f} at {when} (half the "
+                f"horizon: {flow['horizon'] / 2:g}); final gain {t['gain']:+.3f} (needed "
+                f"{GAIN:+.1f}); met on {seeds} of {len(t['met_per_seed'])} seeds"
+            )
     return "\n".join(lines) + "\n"
 
 
+ARM_STYLES = {
+    "static": ("#7f7f7f", "-"),
+    "adaptive": ("#1f77b4", "-"),
+    "adaptive_no_confidence": ("#ff7f0e", "--"),
+    "adaptive_model": ("#2ca02c", ":"),
+    "adaptive_model_stale_only": ("#9467bd", "-."),
+}
+
+
 def figure(results: dict[str, Any], path: Path) -> None:
-    """ARI against the full-observation truth over time, static vs adaptive, per flow."""
+    """ARI against the full-observation truth over time (mean over seeds), every arm, per
+    flow; the static arm's final ARI and half the horizon marked."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     flows = results["flows"]
-    fig, axes = plt.subplots(1, len(flows), figsize=(5.5 * len(flows), 3.6), squeeze=False)
-    colours = {"static": "#7f7f7f", "adaptive": "#1f77b4"}
+    fig, axes = plt.subplots(1, len(flows), figsize=(6.0 * len(flows), 4.0), squeeze=False)
     for ax, (name, flow) in zip(axes.flat, flows.items(), strict=True):
         times = np.asarray(flow["times"])
-        for arm in ARMS:
-            a = flow["arms"][arm]
-            ax.plot(times, a["ari"], color=colours[arm], lw=1.4,
-                    label=f"{arm} (never seen: {a['never_seen']})")  # fmt: skip
-        ax.axhline(flow["target"]["static_final"], color="#d62728", ls=":", lw=1.0,
-                   label="static final ARI")  # fmt: skip
-        ax.axvline(flow["horizon"] / 2, color="#2ca02c", ls="--", lw=1.0, label="half horizon")
+        for arm, a in flow["arms"].items():
+            colour, style = ARM_STYLES[arm]
+            width = 1.8 if arm in ARMS else 1.1
+            ax.plot(times, a["ari"], color=colour, ls=style, lw=width,
+                    label=f"{arm} (never seen: {a['never_seen']:g})")  # fmt: skip
+        if "static" in flow["arms"]:
+            ax.axhline(flow["arms"]["static"]["ari"][-1], color="#d62728", ls=":", lw=1.0,
+                       label="static final ARI")  # fmt: skip
+        ax.axvline(flow["horizon"] / 2, color="#8c564b", ls="--", lw=0.8, label="half horizon")
         unit = flow["units"]["time"] or "nondimensional"
         ax.set_xlabel(f"time ({unit})")
         ax.set_ylabel("ARI vs full observation (unitless)")
         ax.set_ylim(-0.05, 1.05)
-        verdict_text = "met" if flow["target"]["met"] else "missed"
+        target = flow.get("targets", {}).get("adaptive")
+        verdict_text = "" if target is None else f"; target {'met' if target['met'] else 'missed'}"
         ax.set_title(
-            f"{FLOW_TITLES[name]}: {flow['particles']} particles, 4 observers, "
-            f"{flow['fov_area_fraction']:.0%} of the domain; target {verdict_text}",
+            f"{FLOW_TITLES[name]}: {flow['particles']} particles, {flow['observers']} observers, "
+            f"{flow['fov_area_fraction']:.0%} of the domain, {len(flow['seeds'])} seeds"
+            f"{verdict_text}",
             fontsize=9,
         )
         ax.legend(loc="lower right", fontsize=7)
@@ -346,16 +433,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"which flows (default: all: {', '.join(CASES)})",
     )
     parser.add_argument(
+        "--arms",
+        nargs="+",
+        choices=list(ARM_SETTINGS),
+        default=list(ARM_SETTINGS),
+        metavar="ARM",
+        help=f"which arms (default: all: {', '.join(ARM_SETTINGS)})",
+    )
+    parser.add_argument(
         "--quick",
         action="store_true",
         help="fewer particles, a snapshot every 0.5 time units: tests and CI (default: off)",
     )
-    parser.add_argument("--seed", type=int, default=0, metavar="N",
-                        help="particles, landmarks, k-means (default: 0)")  # fmt: skip
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0],
+        metavar="N",
+        help="seeds of the particles, landmarks and k-means; the curves are averaged "
+        "(default: 0)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    results = run_benchmark(tuple(args.flows), quick_size=args.quick, seed=args.seed)
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ValueError(f"--seeds must be distinct, got {args.seeds}")
+    results = run_benchmark(
+        tuple(args.flows), quick_size=args.quick, seeds=tuple(args.seeds), arms=tuple(args.arms)
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, results)
     written = [f"wrote {args.out}"]
