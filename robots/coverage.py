@@ -151,7 +151,12 @@ def rectangle(centre: Point, motion: Motion) -> tuple[float, float, float, float
     """(xmin, xmax, ymin, ymax) of the field of view centred at ``centre`` (xmin may lie
     outside a periodic domain: ``inside`` wraps)."""
     x, y = centre
-    return (x - motion.width / 2, x + motion.width / 2, y - motion.height / 2, y + motion.height / 2)
+    return (
+        x - motion.width / 2,
+        x + motion.width / 2,
+        y - motion.height / 2,
+        y + motion.height / 2,
+    )
 
 
 def inside(
@@ -235,7 +240,9 @@ class Grid:
         (x0, _), (y0, _) = self.bounds
         hx, hy = self.cell
         gx, gy = np.meshgrid(
-            x0 + (np.arange(self.nx) + 0.5) * hx, y0 + (np.arange(self.ny) + 0.5) * hy, indexing="ij"
+            x0 + (np.arange(self.nx) + 0.5) * hx,
+            y0 + (np.arange(self.ny) + 0.5) * hy,
+            indexing="ij",
         )
         return np.stack([gx, gy], axis=-1)
 

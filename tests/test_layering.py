@@ -59,6 +59,7 @@ ZENOH_FREE = (
     "estimator.crowd.validation",
     "estimator.crowd.protocol",
     "estimator.crowd.report",
+    "robots.coverage",
     "robots.mission_runner",
     "robots.mavlink_vehicle",
     "planner.strategy",

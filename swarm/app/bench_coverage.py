@@ -66,9 +66,7 @@ class Arm:
 ARM_SETTINGS = {
     "static": Arm(False, "today's layout: one observer per quadrant, held"),
     "adaptive": Arm(True, "the policy as designed: confidence, staleness and boundary, 1 each"),
-    "adaptive_no_confidence": Arm(
-        True, "ablation: without the confidence term", confidence=0.0
-    ),
+    "adaptive_no_confidence": Arm(True, "ablation: without the confidence term", confidence=0.0),
     "adaptive_model": Arm(
         True, "ablation: need at the flow model's positions (a perfect model here)", model=True
     ),
@@ -170,7 +168,9 @@ def run_arm(
     policy = coverage.Policy(reach_time=setup.reach_time)
     neighbours = coverage.neighbour_index(trajectory[0])
 
-    states = [coverage.ViewState(x, y) for x, y in coverage.static_layout(bounds, motion, *OBSERVERS)]
+    states = [
+        coverage.ViewState(x, y) for x, y in coverage.static_layout(bounds, motion, *OBSERVERS)
+    ]
     targets = [s.centre for s in states]
     n = trajectory.shape[1]
     last_seen = np.full(n, -np.inf)
@@ -185,7 +185,9 @@ def run_arm(
         dt = times[i] - times[i - 1]
         if arm.adaptive:
             age = times[i - 1] - last_seen
-            boundary = None if labels is None else coverage.boundary_fraction(labels, neighbours)
+            boundary: np.ndarray | None = (
+                None if labels is None else coverage.boundary_fraction(labels, neighbours)
+            )
             need = coverage.particle_need(confidence, age, boundary, weights)
             window = coverage.window_scores(
                 coverage.need_map(
@@ -451,8 +453,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=[0],
         metavar="N",
-        help="seeds of the particles, landmarks and k-means; the curves are averaged "
-        "(default: 0)",
+        help="seeds of the particles, landmarks and k-means; the curves are averaged (default: 0)",
     )
 
 

@@ -102,7 +102,9 @@ def test_the_window_of_highest_need_is_where_the_needy_particles_are():
     rng = np.random.default_rng(5)
     grid = coverage.Grid(BOUNDS, 40, 20)
     positions = rng.uniform([0, 0], [2, 1], size=(3000, 2))
-    need = np.where((np.abs(positions[:, 0] - 1.6) < 0.1) & (np.abs(positions[:, 1] - 0.3) < 0.05), 1.0, 0.01)
+    need = np.where(
+        (np.abs(positions[:, 0] - 1.6) < 0.1) & (np.abs(positions[:, 1] - 0.3) < 0.05), 1.0, 0.01
+    )
     window = coverage.window_scores(coverage.need_map(positions, need, grid), grid, MOTION)
     assert coverage.need_map(positions, need, grid).sum() == pytest.approx(need.sum())
     target = coverage.choose_target(
@@ -125,7 +127,12 @@ def test_a_claimed_target_sends_the_second_observer_elsewhere():
     grid = coverage.Grid(BOUNDS, 40, 20)
     rng = np.random.default_rng(11)
     positions = rng.uniform([0, 0], [2, 1], size=(4000, 2))
-    hot = lambda cx, cy, w: w * ((np.abs(positions[:, 0] - cx) < 0.15) & (np.abs(positions[:, 1] - cy) < 0.08))  # noqa: E731
+
+    def hot(cx: float, cy: float, weight: float) -> np.ndarray:
+        return weight * (
+            (np.abs(positions[:, 0] - cx) < 0.15) & (np.abs(positions[:, 1] - cy) < 0.08)
+        )
+
     need = 0.01 + hot(0.6, 0.3, 1.0) + hot(1.4, 0.7, 0.8)  # the best spot, and a second one
     window = coverage.window_scores(coverage.need_map(positions, need, grid), grid, MOTION)
     state = coverage.ViewState(1.0, 0.5)
