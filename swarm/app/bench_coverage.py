@@ -354,7 +354,7 @@ def table(results: dict[str, Any]) -> str:
         for arm, a in flow["arms"].items():
             lines.append(
                 f"| {FLOW_TITLES[name]} | {arm} | {a['final_ari']:.3f} | "
-                f"{a['mean_ari_last_tenth']:.3f} | {a['never_seen']:g} of {flow['particles']} | "
+                f"{a['mean_ari_last_tenth']:.3f} | {a['never_seen']:.1f} of {flow['particles']} | "
                 f"{a['mean_seen_fraction']:.1%} |"
             )
     lines.append("")
@@ -398,7 +398,7 @@ def figure(results: dict[str, Any], path: Path) -> None:
             colour, style = ARM_STYLES[arm]
             width = 1.8 if arm in ARMS else 1.1
             ax.plot(times, a["ari"], color=colour, ls=style, lw=width,
-                    label=f"{arm} (never seen: {a['never_seen']:g})")  # fmt: skip
+                    label=f"{arm} (never seen: {a['never_seen']:.1f})")  # fmt: skip
         if "static" in flow["arms"]:
             ax.axhline(flow["arms"]["static"]["ari"][-1], color="#d62728", ls=":", lw=1.0,
                        label="static final ARI")  # fmt: skip
