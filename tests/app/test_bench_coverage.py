@@ -21,6 +21,7 @@ def run_quick(tmp_path, *extra: str) -> tuple[dict, str]:
     return json.loads(out.read_text()), str(fig)
 
 
+@pytest.mark.slow
 def test_static_and_adaptive_rows_on_the_double_gyre(tmp_path, capsys):
     results, _ = run_quick(tmp_path, "--flows", "double_gyre", "--arms", "static", "adaptive")
     flow = results["flows"]["double_gyre"]
