@@ -14,7 +14,7 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Any
 
 from estimator.assembly import (
@@ -49,7 +49,7 @@ from swarm.wire.presence import PresenceWatcher, declare_presence, live_processe
 from swarm.wire.queries import QueryWorker
 from swarm.wire.rejects import LogThrottle, RejectCounter
 from swarm.wire.schemas import SchemaError, SetsQuery
-from swarm.wire.session import undeclare
+from swarm.wire.session import undeclare, watch_routers
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +111,8 @@ class FusionService:
         self._live: dict[str, None] = {}  # in the order they joined
         self._leaving: dict[str, tuple[object, float]] = {}  # leaves waiting out LEAVE_GRACE
         self._deferred = Deferred("fusion leaves")  # one thread for them all
+        self._recent_sets = RecentPayloads(REPUBLISH_SETS)
+        self._router_watch: Any = None
         self._seen: set[str] = set()
         self._reported: set[str] = set()  # sources that sent data (the assembler thread's)
         self._presence_ignored = 0  # tokens beyond MAX_LIVE_SOURCES
@@ -186,6 +188,10 @@ class FusionService:
             self._publisher = session.declare_publisher(
                 keys.FUSION_SETS_KEY, encoding=schemas.ENCODING
             )
+            try:
+                self._router_watch = watch_routers(session, self._router_changed, quiet=True)
+            except Exception as exc:  # no transport events: nothing is published again
+                log.debug("no transport events: %s", exc)
         assembler = threading.Thread(target=self._assemble_loop, name="fusion assembler")
         estimator = threading.Thread(target=self._estimate_loop, name="fusion estimator")
         self._threads = [assembler, estimator]
@@ -261,6 +267,8 @@ class FusionService:
         undeclare(*reversed(self._declared))
         self._declared.clear()
         self._deferred.close()
+        undeclare(self._router_watch)
+        self._router_watch = None
         if self._watcher is not None:
             self._watcher.close()
         # In pipeline order, so that no thread feeds a queue that is being stopped.
@@ -323,6 +331,20 @@ class FusionService:
                 self.rejects("inbox_full", f"{key}: the assembler is {self._inbox.maxsize} behind")
 
         return on_sample
+
+    def _router_changed(self, zid: str, connected: bool) -> None:
+        """Back on a router after losing it (a hang, a SIGSTOP, a restarted router): what
+        was published just before may have died in the closed link, so the last few sets
+        go out again (receivers take a world time once; later ones come after)."""
+        if not connected or self._publisher is None:
+            return
+        payloads = self._recent_sets.items()
+        for payload in payloads:
+            self._publisher.put(payload)
+        with self._lock:
+            self._counts["republished"] += len(payloads)
+        if payloads:
+            log.info("back on router %s: published the last %d sets again", zid, len(payloads))
 
     def _check_world(self, check: WorldCheck, message: Any) -> None:
         problem = check.see(message.t, getattr(message, "ids", None))
@@ -570,7 +592,9 @@ class FusionService:
             )
         elif sets is not None:  # a shard's fuser hands its snapshots on, publishing none
             done = time.time()
-            self._publisher.put(sets.to_bytes())
+            payload = sets.to_bytes()
+            self._publisher.put(payload)
+            self._recent_sets.add(payload)
             self.stages.finished(time_key(snapshot.t), started, done, time.time())
             with self._lock:
                 self._counts["updates_published"] += 1
@@ -683,6 +707,7 @@ class FusionService:
                 "messages": counts.get("gap_messages", 0),
             },
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
+            "republished_after_reconnect": counts.get("republished", 0),
             "update_ms": self.fuser.update_summary(),
             "stages_ms": self.stages.summary(),
             "checkpoints": None if self.checkpoints is None else self.checkpoints.stats(),
@@ -699,6 +724,25 @@ class FusionService:
             f"late={s['late_dropped']} tracked={s['tracked_particles']} "
             f"live={_names(s['sources']['live'])} backlog={self._work.qsize()}"
         )
+
+
+REPUBLISH_SETS = 5  # sets sent again after a lost router: 0.5 s at 10 Hz, ~2 MB at 20,000
+
+
+class RecentPayloads:
+    """The last ``size`` payloads, oldest first. Thread-safe."""
+
+    def __init__(self, size: int):
+        self._items: deque[bytes] = deque(maxlen=size)
+        self._lock = threading.Lock()
+
+    def add(self, payload: bytes) -> None:
+        with self._lock:
+            self._items.append(payload)
+
+    def items(self) -> list[bytes]:
+        with self._lock:
+            return list(self._items)
 
 
 STATUS_NAMES = 8  # live sources named in a status line; more are counted

@@ -66,10 +66,14 @@ def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
 
 
 def watch_routers(
-    session: zenoh.Session, on_change: Callable[[str, bool], object] | None = None
+    session: zenoh.Session,
+    on_change: Callable[[str, bool], object] | None = None,
+    *,
+    quiet: bool = False,
 ) -> object:
-    """Log (and pass to ``on_change(zid, connected)``) every router this session loses or
-    is connected to after it opened. Keep the returned listener referenced."""
+    """Log (unless ``quiet``: open_session logs them already) and pass to
+    ``on_change(zid, connected)`` every router this session loses or is connected to
+    after it opened. Keep the returned listener referenced."""
 
     def on_event(event: object) -> None:
         try:
@@ -78,7 +82,9 @@ def watch_routers(
                 return  # a router's own clients: its presence watcher logs them
             connected = event.kind == zenoh.SampleKind.PUT  # type: ignore[attr-defined]
             zid = str(transport.zid)
-            if connected:
+            if quiet:
+                pass
+            elif connected:
                 log.info("zenoh: connected to router %s", zid)
             else:
                 log.warning("zenoh: lost router %s", zid)

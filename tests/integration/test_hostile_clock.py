@@ -170,3 +170,6 @@ def test_a_fusion_hung_for_5_s_loses_no_update(router, start_process, open_clien
             assert differences(first, other) == [], (t, differences(first, other))
     assert len(by_t.get(swarm.last_t, ())) == 2, sorted(by_t)[-5:]
     assert "fetching the history after t=" in hung.output
+    # Its link closed while it hung: what it published just before may have died there,
+    # so it sends its last sets again once back (the soak lost one so, without this).
+    assert stats["hung"]["republished_after_reconnect"] > 0, stats["hung"]
