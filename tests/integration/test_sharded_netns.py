@@ -39,6 +39,7 @@ STEPS = int(os.environ.get("SHARD_NETNS_STEPS", "8"))
 STEP_S = float(os.environ.get("SHARD_NETNS_STEP_S", "4"))  # wall seconds per world step
 SHARDS = 4
 STARTUP = 90.0
+SUBSCRIPTIONS_SETTLE_S = 3.0
 ESTIMATOR = ("--precision", "double", "--n-features", "100", "--seed", "0", "--window", "20")
 TESTS = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -100,6 +101,10 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
         process.wait_for_lines(["fusion ready", "observer o1 joined"], STARTUP)
     reducer.wait_for_line("fusion ready", STARTUP)
     comparer.wait_for_line("comparing", STARTUP)
+    # A shard's subscriptions cross its router and the hub's; "ready" does not say they
+    # have arrived, and a shard that misses the world's first batch takes a later reference
+    # than the single fuser (the fresh clone's CI run: 19,582 against 19,596 particles).
+    time.sleep(SUBSCRIPTIONS_SETTLE_S)
     before = {s: link_bytes(hosts, s) for s in spokes}
     started = time.monotonic()
     world = start_process(
