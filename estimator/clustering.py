@@ -124,6 +124,7 @@ class LocalPoints:
         self.points = points
         self.previous = previous
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._norms: np.ndarray | None = None  # |p|^2, once: every Lloyd step's inertia needs it
 
     @property
     def n(self) -> int:
@@ -149,7 +150,9 @@ class LocalPoints:
         else:
             labels, best = self.nearest(centers)
         sums, counts = _sums(self.points, labels, centers.shape[0])
-        inertia = float(np.maximum(best + (self.points * self.points).sum(axis=1), 0.0).sum())
+        if self._norms is None:
+            self._norms = (self.points * self.points).sum(axis=1)
+        inertia = float(np.maximum(best + self._norms, 0.0).sum())
         return Assignment(sums, counts, inertia, changed)
 
     def previous_sums(self, n_sets: int) -> Assignment:
