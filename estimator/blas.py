@@ -12,7 +12,7 @@ from threadpoolctl import ThreadpoolController
 @cache
 def _controller() -> ThreadpoolController:
     # Built once: threadpool_limits() walks every loaded library each time it is entered,
-    # ~6 ms here, a fifth of an update at n = 20,000. BLAS is loaded with numpy, before this.
+    # on every update. BLAS is loaded with numpy, before the first call.
     return ThreadpoolController()
 
 

@@ -88,9 +88,8 @@ def serve(
 
 
 class PresenceLines:
-    """The router's join and leave lines, throttled per cause: anyone may declare 1,000
-    tokens, and a watcher callback that waits on a full log pipe stalls the router's
-    session (measured: ~1 s of latency for everyone for 7 s after 1,000 leaves)."""
+    """The router's join and leave lines, throttled per cause, as the fusion's are: anyone
+    may declare 1,000 tokens, and 2,000 lines of them would drown the router's log."""
 
     def __init__(self, interval: float = 5.0, burst: int = 20):
         from swarm.wire.rejects import LogThrottle

@@ -11,10 +11,11 @@ reaches this session. After a penalty (doubling for each new offence, up to a bo
 key is let in again. ``SubscriptionPlan`` is the zenoh-free decision.
 
 The per-key subscriptions are few on purpose: zenoh-python gives each subscriber with a
-Python callback a thread of its own, and declaring one costs ~1.5 ms here, more while the
-router is flooded. Following every key ever announced (1,000 fake presence tokens, once)
-made the next shut-out declare 1,000 subscribers and stalled the fusion's session for
-seconds (`swarm bench soak --attacks all`). So the plan follows at most ``MAX_FOLLOWED``
+Python callback a thread of its own, and each declaration is a round trip through a router
+that may be flooded. Following every key ever announced (1,000 fake presence tokens, once)
+made the next shut-out declare 1,000 subscribers, and the fusion published nothing for
+30 s (tests/integration/test_fusion_floods.py, the flood after a presence flood). So the
+plan follows at most ``MAX_FOLLOWED``
 keys while a flooder is out: the most recently heard within budget first, then the live
 presence tokens' keys that have sent nothing yet.
 """

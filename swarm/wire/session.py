@@ -82,12 +82,11 @@ def watch_routers(
                 return  # a router's own clients: its presence watcher logs them
             connected = event.kind == zenoh.SampleKind.PUT  # type: ignore[attr-defined]
             zid = str(transport.zid)
-            if quiet:
-                pass
-            elif connected:
-                log.info("zenoh: connected to router %s", zid)
-            else:
-                log.warning("zenoh: lost router %s", zid)
+            if not quiet:
+                if connected:
+                    log.info("zenoh: connected to router %s", zid)
+                else:
+                    log.warning("zenoh: lost router %s", zid)
             if on_change is not None:
                 on_change(zid, connected)
         except Exception:  # never raise into zenoh
