@@ -55,10 +55,9 @@ TARGETS = {
     "nystrom_ari_vs_exact": (0.98, ">="),
     "nystrom_eig_err_vs_exact": (1e-3, "<="),
 }
-# "Today's solver": the arithmetic and clustering before single-precision blocks and the
-# fresh-run margin (precision "double", every fresh k-means run refined): the reference the
-# fast update's labels are held to.
-TODAY = {"precision": "double", "fresh_margin": 0.0}
+# "Today's solver": the arithmetic before single-precision blocks (precision "double"):
+# the reference the fast update's labels are held to.
+TODAY = {"precision": "double"}
 
 
 @dataclass(frozen=True)
@@ -266,12 +265,9 @@ def floor_block(snapshot: np.ndarray, n_features: int, sigma: float) -> float:
 def measure_scale(trajectory: np.ndarray, params: dict, today: bool = False) -> dict:
     """Child: one solver over a whole run, timing every update and, right after it on the
     same snapshot (so under the same load), the floor; labels and rho^2 after each update.
-    ``today``: the reference arithmetic and clustering (``TODAY``)."""
-    from . import clustering
-
+    ``today``: the reference arithmetic (``TODAY``)."""
     if today:
         params = {**params, "precision": TODAY["precision"]}
-        clustering.FRESH_MARGIN = TODAY["fresh_margin"]  # this child process only
     memory = memory_start()
     estimator = OnlineCoherentSets(**params)
     begin = time.perf_counter()

@@ -31,14 +31,20 @@ from operator import add
 from typing import Any, Protocol
 
 import numpy as np
-import scipy.linalg
 from threadpoolctl import threadpool_limits
 
 from .accumulator import RunningMean
 from .clustering import Assignment, LocalPoints, cluster_points
 from .kernels import Kernel
 from .online import OnlineCoherentSets, value_moments, value_scale_of
-from .solvers import PRECISIONS, NystromMap, _regulariser, dominant_pencil, term_of
+from .solvers import (
+    PRECISIONS,
+    NystromMap,
+    _regulariser,
+    dominant_pencil,
+    feature_products,
+    term_of,
+)
 
 SPLITS = ("id", "region")
 """How particles are given to shards: by id modulo the shard count, or by strips of the
@@ -105,7 +111,7 @@ class ReferenceSums:
 @dataclass(frozen=True)
 class SnapshotSums:
     """Sums over a shard's observed particles of one snapshot: count, Phi_X^T Phi_Y (r x r_y),
-    the lower triangle of Phi_Y^T Phi_Y, and the column sums of Phi_X and Phi_Y (used only
+    Phi_Y^T Phi_Y, and the column sums of Phi_X and Phi_Y (used only
     when centring). Phi_X is centred on the reference mean, Phi_Y not centred."""
 
     count: int
@@ -259,9 +265,7 @@ class Shard:
         every = observed.all()
         features_y = feature_map(positions if every else positions[observed], self.dtype)
         blocks = self._blocks if every else self._blocks[observed]
-        cross = (blocks.T @ features_y).astype(np.float64, copy=False)
-        syrk = scipy.linalg.blas.dsyrk if self.dtype == np.float64 else scipy.linalg.blas.ssyrk
-        gram = syrk(1.0, features_y, trans=1, lower=1).astype(np.float64, copy=False)
+        cross, gram = feature_products(blocks, features_y)
         features_x = self._features if every else self._features[observed]
         return SnapshotSums(
             int(features_y.shape[0]),
@@ -310,7 +314,7 @@ class Shard:
 
     def commit(self, found: np.ndarray, mapping: np.ndarray) -> np.ndarray:
         """Label the shard's particles: the set number of their nearest found centre."""
-        labels, _ = self._ready().nearest(found)
+        labels = self._ready().nearest(found)
         self.labels = mapping[labels]
         return self.labels
 

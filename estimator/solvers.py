@@ -235,12 +235,8 @@ class NystromSolver:
         features_y = self._snapshot_features(snapshot, observed)
         blocks = self._features_x_blocks
         features_x = blocks if observed.all() else blocks[observed]
-        cross = (features_x.T @ features_y).astype(np.float64, copy=False)
+        cross, gram_y = feature_products(features_x, features_y)
         reg = _regulariser(self.eps, features_y.shape[0], self.scale_eps)
-        # Phi^T Phi + reg I as a symmetric rank-k update (half the work of a full product);
-        # only its lower triangle is filled, which is all the Cholesky factor reads.
-        syrk = scipy.linalg.blas.dsyrk if self.dtype == np.float64 else scipy.linalg.blas.ssyrk
-        gram_y = syrk(1.0, features_y, trans=1, lower=1).astype(np.float64, copy=False)
         return term_of(cross, gram_y, reg)
 
     def solve(self, mean_term: np.ndarray, k: int) -> Eigenpairs:
@@ -251,9 +247,20 @@ class NystromSolver:
         return (self.feature_map(points) - self.feature_mean) @ coefficients
 
 
+def feature_products(
+    features_x: np.ndarray, features_y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Phi_X^T Phi_Y and Phi_Y^T Phi_Y in double, from blocks in their working precision.
+    Both are full products: OpenBLAS's symmetric rank-k update (syrk) on these tall blocks
+    measured slower than gemm, not twice as fast (tools/update_pieces.py)."""
+    cross = (features_x.T @ features_y).astype(np.float64, copy=False)
+    gram = (features_y.T @ features_y).astype(np.float64, copy=False)
+    return cross, gram
+
+
 def term_of(cross: np.ndarray, gram_y: np.ndarray, reg: float) -> np.ndarray:
-    """A snapshot's term C A^-1 C^T from C = Phi_X^T Phi_Y and the lower triangle of
-    Phi_Y^T Phi_Y (A adds ``reg`` to its diagonal; ``gram_y`` is modified). These products
+    """A snapshot's term C A^-1 C^T from C = Phi_X^T Phi_Y and Phi_Y^T Phi_Y (only its lower
+    triangle is read; A adds ``reg`` to its diagonal; ``gram_y`` is modified). These products
     are sums over particles: a sharded fusion adds its shards' before calling this."""
     gram_y[np.diag_indices_from(gram_y)] += reg
     # C A^-1 C^T through a Cholesky factor keeps the result symmetric to rounding.

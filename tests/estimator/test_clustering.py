@@ -157,3 +157,29 @@ def test_sets_keep_their_numbers_once_the_operator_settles(gyre_label_history):
     for previous, labels in itertools.pairwise(gyre_label_history[-6:]):
         assert adjusted_rand_score(previous, labels) >= 0.8
         assert (labels == previous).mean() >= 0.9
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pruned_searches_give_every_point_its_nearest_centre(seed):
+    """LocalPoints searches again only the points a move of the centres could relabel.
+    Centres that wander away from and back towards the last full search's (distances that
+    are not monotone, as Lloyd's early steps) must still give every point its nearest
+    centre, and sums, counts and inertia equal to a direct computation."""
+    from estimator.clustering import LocalPoints
+
+    rng = np.random.default_rng(seed)
+    k = 4
+    points = rng.normal(size=(3000, 3))
+    local = LocalPoints(points)
+    start = points[rng.choice(points.shape[0], k, replace=False)]
+    for step in range(40):
+        size = (0.3, 0.02, 0.001, 0.05)[step % 4] * rng.random()
+        centers = start + size * rng.normal(size=start.shape)
+        assignment = local.assign(centers)
+        squared = ((points[:, None, :] - centers[None]) ** 2).sum(axis=2)
+        nearest = squared.argmin(axis=1)
+        np.testing.assert_array_equal(local.nearest(centers), nearest)
+        np.testing.assert_array_equal(assignment.counts, np.bincount(nearest, minlength=k))
+        for j in range(k):
+            np.testing.assert_allclose(assignment.sums[j], points[nearest == j].sum(axis=0))
+        np.testing.assert_allclose(assignment.inertia, squared.min(axis=1).sum(), rtol=1e-9)
