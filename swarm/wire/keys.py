@@ -164,7 +164,7 @@ FUSION_SETS = Channel(
     pattern=f"{ROOT}/fusion/sets",
     what="latest coherent sets (public, plain msgpack map)",
     publishers="fusion service",
-    subscribers="planner, monitoring, outside clients",
+    subscribers="planner, adaptive observers, monitoring, outside clients",
     schema="`CoherentSets`",
 )
 FUSION_QUERY = Channel(
@@ -196,8 +196,16 @@ MISSION_STATUS = Channel(
     pattern=f"{ROOT}/planner/{{id}}/status",
     what="the planner's view of boat `<id>`'s mission: state, track, energy, outcome",
     publishers="planner",
-    subscribers="launcher (summary, figure), tools",
+    subscribers="launcher (summary, figure), adaptive observers (the goal), tools",
     schema="`MissionStatus`",
+)
+OBSERVER_CLAIM = Channel(
+    name="observer claim",
+    pattern=f"{ROOT}/observer/{{id}}/claim",
+    what="where adaptive observer `<id>` is going to look: its target and rectangle",
+    publishers="observer `<id>` (`--adaptive`)",
+    subscribers="the other adaptive observers",
+    schema="`ObserverClaim`",
 )
 CROWD_REGIONS = Channel(
     name="crowd regions",
@@ -227,6 +235,7 @@ CHANNELS: tuple[Channel, ...] = (
     BOAT_MAVLINK_IN,
     BOAT_MAVLINK_OUT,
     MISSION_STATUS,
+    OBSERVER_CLAIM,
     CROWD_REGIONS,
     PRESENCE,
 )
@@ -244,6 +253,7 @@ ALL_OBSERVER_HISTORY = OBSERVER_HISTORY.wildcard()  # fleet/observer/*/history
 ALL_GLIDER_HISTORY = GLIDER_HISTORY.wildcard()  # fleet/glider/*/history
 ALL_MISSION_STATUS = MISSION_STATUS.wildcard()  # fleet/planner/*/status
 ALL_CROWD_REGIONS = CROWD_REGIONS.wildcard()  # fleet/crowd/*/regions
+ALL_OBSERVER_CLAIMS = OBSERVER_CLAIM.wildcard()  # fleet/observer/*/claim
 ALL_PRESENCE = f"{ROOT}/presence/**"
 
 
@@ -282,6 +292,16 @@ def boat_mavlink_out_key(boat_id: str) -> str:
 def mission_status_key(boat_id: str) -> str:
     """``fleet/planner/<id>/status``: the planner's status of boat ``<id>``'s mission."""
     return MISSION_STATUS.key(id=boat_id)
+
+
+def observer_claim_key(observer_id: str) -> str:
+    """``fleet/observer/<id>/claim``: where adaptive observer ``<id>`` is going to look."""
+    return OBSERVER_CLAIM.key(id=observer_id)
+
+
+def observer_from_claim_key(key: object) -> str:
+    """The observer id of a claim key."""
+    return OBSERVER_CLAIM.parse(key)["id"]
 
 
 def crowd_regions_key(service_id: str) -> str:

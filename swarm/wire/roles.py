@@ -108,6 +108,8 @@ _ROLES = (
         command="observer",
         module="robots.observer",
         source=OBSERVATIONS,
+        # --adaptive: the sets for the need, the others' claims, the planner's goals
+        subscribes=(keys.FUSION_SETS_KEY, keys.ALL_OBSERVER_CLAIMS, keys.ALL_MISSION_STATUS),
     ),
     Role(
         "glider",

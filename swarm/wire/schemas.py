@@ -506,6 +506,46 @@ class MissionStatus(Message):
         }
 
 
+def _rectangle_ordered(key: str) -> Rule:
+    """The rectangle ``key`` (xmin, xmax, ymin, ymax) has xmin <= xmax and ymin <= ymax."""
+
+    def rule(record: Any, where: str) -> None:
+        xmin, xmax, ymin, ymax = box = getattr(record, key)
+        if xmin > xmax or ymin > ymax:
+            raise SchemaError(f"{where}.{key}", f"needs xmin <= xmax, ymin <= ymax: {box}")
+
+    return rule
+
+
+def _target_inside(claim: ObserverClaim, where: str) -> None:
+    xmin, xmax, ymin, ymax = claim.rectangle
+    x, y = claim.target
+    if not (xmin <= x <= xmax and ymin <= y <= ymax):
+        raise SchemaError(f"{where}.target", f"{claim.target} is outside the rectangle")
+
+
+@dataclass(frozen=True, eq=False)
+class ObserverClaim(Message):
+    """Where an adaptive observer is going to look, on ``fleet/observer/<id>/claim``.
+
+    ``target`` is the centre it flies its field of view to, ``rectangle`` (xmin, xmax, ymin,
+    ymax, domain units) the field of view it will see there (a periodic axis may put xmin
+    or xmax outside the domain); ``t`` is the world time it chose them at, ``stamp`` the
+    wall-clock publication time. The other adaptive observers keep away from the
+    rectangle (robots/adaptive_observer.py, docs/coverage.md "Live observers").
+    """
+
+    KIND: ClassVar[str] = "observer_claim"
+    RULES: ClassVar[tuple[Rule, ...]] = (_rectangle_ordered("rectangle"), _target_inside)
+
+    observer: str = wire(Id())
+    seq: int = wire(Int())
+    t: float = wire(_TIME)
+    stamp: float = wire(Float())
+    target: tuple[float, float] = wire(Vector(2))
+    rectangle: tuple[float, float, float, float] = wire(Vector(4))
+
+
 @dataclass(frozen=True)
 class CrowdRegion(Record):
     """One coherent set of a crowd as a region: its ``label``, semantic ``kind`` (one of
@@ -718,6 +758,7 @@ MESSAGES: Mapping[str, type[Message]] = MappingProxyType(
             CrowdRegions,
             ShardCall,
             ShardAnswer,
+            ObserverClaim,
         )
     }
 )

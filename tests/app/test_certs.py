@@ -323,9 +323,10 @@ READS = {  # certificate -> (keys it must read, keys it must not)
         [keys.observer_history_key("south"), keys.ALL_OBSERVATIONS, keys.WORLD_TRUTH_KEY,
          keys.FUSION_SETS_KEY, keys.boat_mavlink_out_key("2"), "fleet/**"],
     ),
-    "observer/south": (
-        [keys.WORLD_TRUTH_KEY],
-        [keys.observer_history_key("north"), keys.ALL_OBSERVATIONS, keys.FUSION_SETS_KEY],
+    "observer/south": (  # an adaptive observer reads the sets, the claims and the goals
+        [keys.WORLD_TRUTH_KEY, keys.FUSION_SETS_KEY, keys.observer_claim_key("north"),
+         keys.ALL_MISSION_STATUS],
+        [keys.observer_history_key("north"), keys.ALL_OBSERVATIONS, keys.FUSION_QUERY_KEY],
     ),
     "glider/g1": ([keys.WORLD_TRUTH_KEY], [keys.observer_history_key("south")]),
     "fusion/fusion": (

@@ -157,6 +157,9 @@ SAMPLE_BUILDERS: dict[str, Callable[[], schemas.Message]] = {
         sum_y=np.zeros(3),
         labels=np.array([0, 1, 1]),
     ),
+    "observer_claim": lambda: schemas.ObserverClaim(
+        observer="o2", seq=4, t=3.5, stamp=1.0, target=(1.25, 0.5), rectangle=(1.0, 1.5, 0.3, 0.7)
+    ),
 }
 """One builder per message kind (a kind without one is not fuzzed, and a test says so)."""
 
