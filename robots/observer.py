@@ -13,14 +13,14 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from robots import flows
+from robots import adaptive_observer, flows
 from robots.flows import FLOW_NAMES, make_flow
 from robots.sensors import (
     add_history_arguments,
@@ -164,6 +164,22 @@ class ObserverSettings:
         field_of_view_at(self.fov, self.fov_velocity, 0.0, self.bounds)  # checks the motion
 
 
+class Pilot(Protocol):
+    """What moves a field of view beyond its fixed velocity (robots.adaptive_observer):
+    ``fly(t, fov)`` is where to look at world time ``t`` given the observer's own ``fov``
+    there, ``saw(batch)`` what was seen, ``aloft`` False once its battery is spent (it
+    then sees nothing), ``restart()`` a world that started again."""
+
+    @property
+    def aloft(self) -> bool: ...
+
+    def fly(self, t: float, fov: FieldOfView) -> FieldOfView: ...
+
+    def saw(self, batch: schemas.ObservationBatch) -> None: ...
+
+    def restart(self) -> None: ...
+
+
 class Observer:
     """An observer's logic, zenoh-free: ``step(truth)`` is the batch to publish, or None.
 
@@ -171,12 +187,15 @@ class Observer:
     ("not_every") or is not newer than the last one observed ("stale": a duplicate or a
     late truth). A truth of step 0 after later steps means the world was restarted: it
     is observed and starts the count again. ``seq`` numbers batches from 0 and never
-    goes back.
+    goes back. With a ``pilot``, the pilot says where the field of view is.
     """
 
-    def __init__(self, settings: ObserverSettings, rng: np.random.Generator):
+    def __init__(
+        self, settings: ObserverSettings, rng: np.random.Generator, pilot: Pilot | None = None
+    ):
         self.settings = settings
         self.rng = rng
+        self.pilot = pilot
         self.seq = 0
         self.last_step: int | None = None
 
@@ -200,11 +219,19 @@ class Observer:
         if self.skip_reason(truth) is not None:
             return None
         s = self.settings
+        pilot = self.pilot
         if truth.step == 0 and self.last_step:
             log.info("observer %s: the world restarted (step 0 again)", s.observer_id)
+            if pilot is not None:
+                pilot.restart()
         self.last_step = truth.step
         fov = self.field_of_view(truth.t)
-        ids, positions = observe(truth.positions, truth.ids, fov, self.rng, s.noise, s.miss)
+        if pilot is not None:
+            fov = pilot.fly(truth.t, fov)
+        if pilot is None or pilot.aloft:
+            ids, positions = observe(truth.positions, truth.ids, fov, self.rng, s.noise, s.miss)
+        else:  # landed
+            ids, positions = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         batch = schemas.ObservationBatch(
             observer=s.observer_id,
             seq=self.seq,
@@ -215,6 +242,8 @@ class Observer:
             field_of_view=fov,
         )
         self.seq += 1
+        if pilot is not None:
+            pilot.saw(batch)
         return batch
 
 
@@ -267,6 +296,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=int, help="seed (with the id; default: derived from the id alone)"
     )
     add_history_arguments(parser, "batches")
+    adaptive_observer.add_arguments(parser)
     add_zenoh_arguments(parser)
 
 
@@ -288,6 +318,28 @@ def settings_from_args(args: argparse.Namespace) -> ObserverSettings:
     )
 
 
+def adaptive_from_args(
+    args: argparse.Namespace, settings: ObserverSettings
+) -> tuple[adaptive_observer.AdaptivePilot, adaptive_observer.AdaptiveLink]:
+    """The pilot and its zenoh link that --adaptive asks for; ValueError naming the flag."""
+    if settings.bounds is None:
+        raise ValueError("--adaptive needs the domain: give --flow or --domain")
+    period_x = make_flow(args.flow).period[0] if args.flow is not None else None
+    xmin, xmax, ymin, ymax = settings.fov
+    (dx0, dx1), (dy0, dy1) = settings.bounds
+    if not (xmin < xmax and ymin < ymax):
+        raise ValueError(f"--adaptive needs a --fov of some area, got {list(settings.fov)}")
+    if xmax - xmin > dx1 - dx0 or ymax - ymin > dy1 - dy0:
+        raise ValueError(f"--adaptive: --fov {list(settings.fov)} is larger than the domain")
+    pilot = adaptive_observer.AdaptivePilot(
+        settings.observer_id,
+        (xmax - xmin, ymax - ymin),
+        settings.bounds,
+        adaptive_observer.settings_from_args(args, period_x),
+    )
+    return pilot, adaptive_observer.AdaptiveLink(pilot)
+
+
 def run(args: argparse.Namespace) -> int:
     from swarm.wire.config import ConfigError, zenoh_config
     from swarm.wire.session import SessionError
@@ -302,9 +354,16 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    observer = Observer(settings, sensor_rng(settings.observer_id, args.seed))
+    pilot = link = None
+    if args.adaptive:
+        try:
+            pilot, link = adaptive_from_args(args, settings)
+        except ValueError as exc:
+            log.error("%s", exc)
+            return 2
+    observer = Observer(settings, sensor_rng(settings.observer_id, args.seed), pilot)
     try:
-        return serve(observer, zenoh_config(args), history=history)
+        return serve(observer, zenoh_config(args), history=history, extras=link)
     except (ConfigError, SessionError) as exc:
         log.error("%s", exc)
         return 1
@@ -315,17 +374,30 @@ TRUTH_QUEUE = 4
 particles hold about 2 MB."""
 
 
+class SenseExtras(Protocol):
+    """What an observer does on its session beside sensing (robots.adaptive_observer's
+    link): declare more (``attach``, returning what undeclares it), take in what came
+    before each truth is sensed (``before``), publish more after a batch (``after``)."""
+
+    def attach(self, session: zenoh.Session) -> Callable[[], None]: ...
+
+    def before(self) -> None: ...
+
+    def after(self, batch: schemas.ObservationBatch) -> None: ...
+
+
 def serve(
     observer: Observer,
     config: zenoh.Config,
     *,
     stop: threading.Event | None = None,
     history: History | None = None,
+    extras: SenseExtras | None = None,
 ) -> int:
     """Run ``observer`` until SIGINT/SIGTERM (or ``stop``); returns 0.
 
     With ``history``, every published batch is kept there and served on the observer's
-    history queryable.
+    history queryable. ``extras`` runs on the same session and thread as the sensing.
     """
     oid = observer.settings.observer_id
     rejections = RejectCounter(log, "rejected world truth")
@@ -335,7 +407,14 @@ def serve(
         reason = observer.skip_reason(truth)
         if reason == "stale":
             rejections.reject(reason, f"step {truth.step} after {observer.last_step}")
-        return None if reason is not None else observer.step(truth)
+        if reason is not None:
+            return None
+        if extras is not None:
+            extras.before()
+        batch = observer.step(truth)
+        if extras is not None and batch is not None:
+            extras.after(batch)
+        return batch
 
     published = serve_sensor(
         config,
@@ -352,6 +431,7 @@ def serve(
             "observer %s ready (field of view %s)", oid, list(observer.settings.fov)
         ),
         sense=sense,
+        attach=None if extras is None else extras.attach,
     )
     log.info(
         "observer %s stopped: %d batches published, %d truths received, rejected %s",

@@ -132,6 +132,7 @@ def serve_sensor(
     rejections: RejectCounter,
     ready: Callable[[], None],
     sense: Callable[[schemas.WorldTruth], schemas.ObservationBatch | schemas.GliderFix | None],
+    attach: Callable[[zenoh.Session], Callable[[], None]] | None = None,
 ) -> int:
     """The process of a simulated sensor (observer, glider) until SIGINT/SIGTERM (or
     ``stop``): the number of messages it published.
@@ -142,7 +143,9 @@ def serve_sensor(
     ("malformed"), and so is every truth a full PayloadQueue dropped ("queue_full"); a
     jump of the world's step or time is held aside until corroborated (``admit_truth``).
     With ``history``, every message published is kept there and served on
-    ``history_key``. ``ready`` logs that the sensor is up.
+    ``history_key``. ``ready`` logs that the sensor is up. ``attach(session)``, called once
+    the session is open and before ``ready``, declares what else the sensor needs (an
+    adaptive observer's subscriptions and claim publisher) and returns what undeclares it.
     """
 
     published = 0
@@ -155,6 +158,7 @@ def serve_sensor(
         server = None
         if history is not None:
             server = HistoryServer(session, history_key, history, what)
+        detach = attach(session) if attach is not None else None
         ready()
         try:
             while not stopper.is_set():
@@ -181,6 +185,8 @@ def serve_sensor(
                     if history is not None:
                         history.append(message.t, payload)
         finally:
+            if detach is not None:
+                detach()
             if server is not None:
                 server.close()
             subscriber.undeclare()

@@ -1,0 +1,346 @@
+"""The adaptive observer without zenoh: the claim message, the goal term of the need, which
+claims and goals count, the particle memory, the pilot's phases (static, adaptive,
+landed), two pilots that read each other's claims, and the link's refusals."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from robots import coverage
+from robots.adaptive_observer import (
+    AdaptiveLink,
+    AdaptivePilot,
+    AdaptiveSettings,
+    Heard,
+    ParticleMemory,
+    default_grid,
+    goal_proximity,
+    live_claims,
+    live_goals,
+)
+from robots.flows import DoubleGyre, advect, make_flow, uniform_particles
+from robots.observer import Observer, ObserverSettings, adaptive_from_args, add_arguments
+from robots.observer import settings_from_args as observer_settings
+from swarm.wire import keys, schemas
+from swarm.wire.schemas import ObserverClaim, SchemaError
+
+BOX = ((0.0, 2.0), (0.0, 1.0))  # the double gyre's domain
+SIZE = (0.5, 0.3)
+LIMITS = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi)
+
+
+def claim(**overrides) -> ObserverClaim:
+    fields = dict(observer="o2", seq=3, t=1.5, stamp=10.0, target=(1.0, 0.5))
+    fields["rectangle"] = (0.75, 1.25, 0.35, 0.65)
+    return ObserverClaim(**{**fields, **overrides})
+
+
+def status(boat: str, goal, state: str = "running") -> schemas.MissionStatus:
+    return schemas.MissionStatus(
+        boat=boat, planner="coherent", state=state, t=1.0, stamp=1.0, start=(0.1, 0.1),
+        goal=goal, waypoints=np.zeros((0, 2)), track=np.zeros((0, 2)), time_s=0.0,
+        effort=0.0, motor_s=0.0,
+    )  # fmt: skip
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+# --------------------------------------------------------------------------------------
+# The claim message.
+
+
+def test_a_claim_round_trips_and_is_plain_msgpack():
+    message = claim()
+    decoded = ObserverClaim.from_bytes(message.to_bytes())
+    assert decoded == message
+    assert schemas.decode("observer_claim", message.to_bytes()) == message
+    raw = msgpack.unpackb(message.to_bytes())
+    assert raw["kind"] == "observer_claim"
+    assert raw["target"] == [1.0, 0.5] and raw["rectangle"] == [0.75, 1.25, 0.35, 0.65]
+
+
+@pytest.mark.parametrize(
+    "field, value, error",
+    [
+        ("rectangle", [1.25, 0.75, 0.35, 0.65], "needs xmin <= xmax"),
+        ("target", [3.0, 0.5], "outside the rectangle"),
+        ("target", [float("nan"), 0.5], "must be finite"),
+        ("rectangle", [0.0, 1.0, 0.0], "expected 4 numbers"),
+        ("observer", "a/b", "forbidden characters"),
+        ("kind", "observation_batch", "expected 'observer_claim'"),
+        ("seq", -1, "must be in"),
+    ],
+    ids=["disordered", "target-outside", "nan", "short", "bad-id", "wrong-kind", "seq"],
+)
+def test_a_malformed_claim_is_refused_naming_the_field(field, value, error):
+    raw = claim().to_dict()
+    raw[field] = value
+    with pytest.raises(SchemaError, match=error) as exc:
+        ObserverClaim.from_bytes(msgpack.packb(raw))
+    assert exc.value.field.startswith("ObserverClaim")
+
+
+def test_the_claim_key_is_the_observers_own():
+    assert keys.observer_claim_key("o1") == "fleet/observer/o1/claim"
+    assert keys.ALL_OBSERVER_CLAIMS == "fleet/observer/*/claim"
+    assert keys.observer_from_claim_key("fleet/observer/o1/claim") == "o1"
+    with pytest.raises(keys.KeyExprError):
+        keys.observer_from_claim_key("fleet/observer/o1/observations")
+
+
+# --------------------------------------------------------------------------------------
+# The goal term, and which claims and goals count.
+
+
+def test_goal_proximity_is_one_inside_falling_to_zero_at_twice_the_radius():
+    positions = np.array([[1.0, 0.5], [1.1, 0.5], [1.3, 0.5], [1.5, 0.5], [np.nan, np.nan]])
+    near = goal_proximity(positions, np.array([[1.0, 0.5]]), radius=0.2)
+    np.testing.assert_allclose(near, [1.0, 1.0, 0.5, 0.0, 0.0])
+    assert not goal_proximity(positions, np.zeros((0, 2)), 0.2).any()
+    two = goal_proximity(positions, np.array([[1.0, 0.5], [1.5, 0.5]]), 0.2)
+    np.testing.assert_allclose(two, [1.0, 1.0, 1.0, 1.0, 0.0])
+    wrapped = goal_proximity(np.array([[19.9, 0.0]]), np.array([[0.05, 0.0]]), 0.2, period_x=20.0)
+    assert wrapped[0] == 1.0
+    with pytest.raises(ValueError, match="goal radius must be a positive number"):
+        goal_proximity(positions, np.zeros((1, 2)), 0.0)
+
+
+def test_with_only_the_goal_weighted_the_best_window_is_over_the_goal():
+    flow = DoubleGyre()
+    rng = np.random.default_rng(3)
+    x = uniform_particles(flow, 3000, rng)
+    goal = np.array([[1.6, 0.3]])
+    adaptive = AdaptiveSettings(
+        max_speed=0.5, max_turn_rate=math.pi, goal_radius=0.1,
+        weights=coverage.NeedWeights(confidence=0.0, stale=0.0, boundary=0.0),
+    )  # fmt: skip
+    clock = Clock()
+    pilot = AdaptivePilot("o1", SIZE, BOX, adaptive, clock)
+    ids = np.arange(len(x))
+    pilot.take_sets(sets_of(ids, x, t=0.0))
+    assert not pilot.need(0.0).any()  # nothing needed before a goal is known
+    pilot.take_status(status("1", tuple(goal[0])))
+    scores = pilot.need(0.0)
+    i, j = np.unravel_index(np.argmax(scores), scores.shape)
+    centre = pilot.grid.centres()[i, j]
+    assert abs(centre[0] - goal[0, 0]) <= 0.15 and abs(centre[1] - goal[0, 1]) <= 0.15
+    pilot.take_status(status("1", tuple(goal[0]), state="reached"))
+    assert not pilot.need(0.0).any()  # a mission that ended wants nothing
+
+
+def test_only_fresh_claims_of_observers_still_present_count():
+    claims = {
+        "o2": Heard(claim(observer="o2", target=(1.0, 0.5)), received=99.0),
+        "o3": Heard(claim(observer="o3", target=(1.1, 0.5), rectangle=(0.9, 1.3, 0.4, 0.6)), 90.0),
+        "o4": Heard(claim(observer="o4", target=(1.05, 0.5), rectangle=(1, 1.1, 0.4, 0.6)), 99.5),
+    }
+    got = live_claims(claims, now=100.0, timeout=3.0, left=lambda o: o == "o4")
+    np.testing.assert_array_equal(got, [[1.0, 0.5]])  # o3 too old, o4 gone
+    assert live_claims({}, 100.0, 3.0).shape == (0, 2)
+
+
+def test_only_goals_of_missions_under_way_and_heard_lately_count():
+    statuses = {
+        "1": Heard(status("1", (4.0, 0.3)), 99.0),
+        "2": Heard(status("2", (1.0, 1.0), state="failed"), 99.0),
+        "3": Heard(status("3", (2.0, 2.0), state="lost"), 99.0),
+        "4": Heard(status("4", (3.0, 3.0)), 50.0),
+    }
+    np.testing.assert_array_equal(live_goals(statuses, 100.0, 3.0), [[4.0, 0.3], [2.0, 2.0]])
+
+
+# --------------------------------------------------------------------------------------
+# The memory of particles.
+
+
+def test_memory_keeps_the_latest_sighting_and_the_first_position():
+    memory = ParticleMemory()
+    memory.saw(np.array([5, 2]), np.array([[0.5, 0.5], [0.2, 0.2]]), t=1.0)
+    memory.saw(np.array([9, 5]), np.array([[0.9, 0.9], [np.nan, np.nan]]), t=2.0)  # 5 unseen
+    memory.saw(np.array([2]), np.array([[0.3, 0.3]]), t=3.0)
+    memory.saw(np.array([2]), np.array([[0.1, 0.1]]), t=2.5)  # older news changes nothing
+    age, last, first = memory.known(np.array([2, 5, 9, 7]), t=4.0)
+    np.testing.assert_allclose(age, [1.0, 3.0, 2.0, np.inf])
+    np.testing.assert_allclose(last[:3], [[0.3, 0.3], [0.5, 0.5], [0.9, 0.9]])
+    np.testing.assert_allclose(first[:3], [[0.2, 0.2], [0.5, 0.5], [0.9, 0.9]])
+    assert np.isnan(last[3]).all() and np.isnan(first[3]).all()
+    assert len(memory) == 3
+
+
+# --------------------------------------------------------------------------------------
+# The pilot.
+
+
+def sets_of(ids, positions, t, confidence=None) -> schemas.CoherentSets:
+    labels = (positions[:, 0] > 1.0).astype(np.int64)
+    return schemas.CoherentSets(
+        t=t, step=1, ids=ids, labels=labels, eigenvalues=[1.0, 0.9], n_sets=2,
+        n_observed=len(ids), stamp=0.0, positions=positions,
+        confidence=None if confidence is None else np.asarray(confidence, np.float32),
+    )  # fmt: skip
+
+
+def truth_at(i, t, positions) -> schemas.WorldTruth:
+    return schemas.WorldTruth(t=t, step=i, ids=np.arange(len(positions)), positions=positions)
+
+
+@pytest.fixture(scope="module")
+def gyre():
+    flow = DoubleGyre()
+    x0 = uniform_particles(flow, 600, np.random.default_rng(11))  # not the seed tuned on
+    times = np.round(np.arange(61) * 0.1, 10)
+    return times, advect(flow, x0, times)
+
+
+def make_observer(oid, fov, adaptive=LIMITS, clock=None):
+    settings = ObserverSettings(oid, fov, bounds=BOX)
+    size = (fov[1] - fov[0], fov[3] - fov[2])
+    pilot = AdaptivePilot(oid, size, BOX, adaptive, clock or Clock())
+    return Observer(settings, np.random.default_rng(0), pilot), pilot
+
+
+def test_it_keeps_its_static_field_of_view_until_the_first_sets(gyre):
+    times, trajectory = gyre
+    fov = (0.2, 0.7, 0.2, 0.5)
+    observer, pilot = make_observer("o1", fov)
+    for i in range(5):
+        batch = observer.step(truth_at(i, times[i], trajectory[i]))
+        assert batch.field_of_view == fov
+        assert pilot.claim().target == pytest.approx((0.45, 0.35))  # where it is
+    pilot.take_sets(sets_of(np.arange(600), trajectory[4], times[4], np.full(600, 0.9)))
+    centres = []
+    for i in range(5, 30):
+        batch = observer.step(truth_at(i, times[i], trajectory[i]))
+        xmin, xmax, ymin, ymax = batch.field_of_view
+        assert xmax - xmin == pytest.approx(0.5) and ymax - ymin == pytest.approx(0.3)
+        assert 0.0 <= xmin and xmax <= 2.0 and 0.0 <= ymin and ymax <= 1.0
+        centres.append(((xmin + xmax) / 2, (ymin + ymax) / 2))
+        c = pilot.claim()
+        assert c.rectangle == pytest.approx(coverage.rectangle(c.target, pilot.motion))
+    steps = np.hypot(*np.diff(np.array(centres), axis=0).T)
+    assert steps.max() <= 0.5 * 0.1 + 1e-9  # the speed limit, per 0.1 time unit
+    assert steps.sum() > 0.2  # it did fly
+
+
+def test_a_spent_battery_lands_it_it_sees_nothing_and_claims_nothing(gyre):
+    times, trajectory = gyre
+    adaptive = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi, endurance=1.0)
+    observer, pilot = make_observer("o1", (0.0, 2.0, 0.0, 1.0), adaptive)  # sees everything
+    seen = [len(observer.step(truth_at(i, times[i], trajectory[i])).ids) for i in range(15)]
+    assert seen[:11] == [600] * 11  # t = 0 .. 1.0: aloft
+    assert seen[11:] == [0] * 4 and pilot.claim() is None
+    observer.step(truth_at(0, 0.0, trajectory[0]))  # the world restarts: a fresh battery
+    assert pilot.aloft and pilot.claim() is not None
+
+
+def overlap(a, b) -> float:
+    """Shared area of two rectangles over the area of the first."""
+    w = max(0.0, min(a[1], b[1]) - max(a[0], b[0]))
+    h = max(0.0, min(a[3], b[3]) - max(a[2], b[2]))
+    return w * h / ((a[1] - a[0]) * (a[3] - a[2]))
+
+
+def fly_pair(seed: int, read_claims: bool) -> np.ndarray:
+    """Two pilots over 600 double-gyre particles for 6 time units, starting with more than
+    half of o1's view shared, fed the sets of the step before from t = 0.3: the share of
+    o1's field of view that o2 sees too, at every step from t = 1.5."""
+    flow = DoubleGyre()
+    x0 = uniform_particles(flow, 600, np.random.default_rng(seed))
+    times = np.round(np.arange(61) * 0.1, 10)
+    trajectory = advect(flow, x0, times)
+    ids = np.arange(len(x0))
+    clock = Clock()
+    pair = [
+        make_observer("o1", (0.3, 0.8, 0.3, 0.6), clock=clock),
+        make_observer("o2", (0.5, 1.0, 0.35, 0.65), clock=clock),
+    ]
+    assert overlap((0.3, 0.8, 0.3, 0.6), (0.5, 1.0, 0.35, 0.65)) > 0.5
+    shared = []
+    for i, t in enumerate(times):
+        if i >= 3:
+            sets = sets_of(ids, trajectory[i - 1], times[i - 1], np.full(len(ids), 0.5))
+            for _, pilot in pair:
+                pilot.take_sets(sets)
+        batches = [observer.step(truth_at(i, t, trajectory[i])) for observer, _ in pair]
+        claims = [pilot.claim() for _, pilot in pair]
+        if read_claims:
+            assert pair[0][1].take_claim(claims[1]) and pair[1][1].take_claim(claims[0])
+            assert not pair[0][1].take_claim(claims[0])  # its own is no claim
+        if i >= 15:
+            shared.append(overlap(batches[0].field_of_view, batches[1].field_of_view))
+    return np.array(shared)
+
+
+# Seeds 11-13 chose the thresholds; these are others.
+PAIR_SEEDS = (21, 22, 23)
+
+
+@pytest.mark.parametrize("seed", PAIR_SEEDS)
+def test_two_pilots_that_read_each_others_claims_look_at_different_places(seed):
+    shared = fly_pair(seed, read_claims=True)
+    assert np.mean(shared < 0.25) >= 0.9, shared
+
+
+def test_without_the_claims_they_often_look_at_the_same_place():
+    # The control of the test above: the same runs without claims share far more.
+    with_claims = np.mean([fly_pair(seed, True).mean() for seed in PAIR_SEEDS])
+    without = np.mean([fly_pair(seed, False).mean() for seed in PAIR_SEEDS])
+    assert without > 0.2 > 5 * with_claims, (without, with_claims)
+
+
+# --------------------------------------------------------------------------------------
+# The link's refusals, and the flags.
+
+
+def test_the_link_refuses_malformed_and_forged_claims_and_goes_on(caplog):
+    _, pilot = make_observer("o1", (0.3, 0.8, 0.3, 0.6))
+    link = AdaptiveLink(pilot)
+    link.claims.put(keys.observer_claim_key("o2"), b"\x93not a claim")
+    link.claims.put(keys.observer_claim_key("o3"), claim(observer="o2").to_bytes())  # forged
+    link.claims.put("fleet/observer/o4/claim/x", claim(observer="o4").to_bytes())  # bad key
+    link.sets.put(b"garbage")
+    with caplog.at_level("WARNING"):
+        link.before()
+    assert link.rejections.counts == {"malformed_claim": 3, "malformed_sets": 1}
+    assert "rejected message (malformed_claim" in caplog.text
+    assert pilot.claims == {}
+    link.claims.put(keys.observer_claim_key("o2"), claim(observer="o2").to_bytes())
+    link.before()
+    assert set(pilot.claims) == {"o2"} and link.heard == {"o2": 1}
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(["--id", "o1", "--fov", "0.2", "0.7", "0.2", "0.5", *argv])
+
+
+def test_the_flags_make_the_pilot_and_bad_ones_are_refused_by_name():
+    args = parse("--adaptive", "--flow", "bickley_jet", "--max-speed", "2.5", "--endurance", "40")
+    pilot, link = adaptive_from_args(args, observer_settings(args))
+    assert pilot.motion.max_speed == 2.5 and pilot.motion.endurance == 40.0
+    assert pilot.adaptive.period_x == make_flow("bickley_jet").period[0] and link.observer is pilot
+    assert pilot.grid.nx == 40 and default_grid(BOX) == (40, 20)
+    with pytest.raises(ValueError, match="needs the domain"):
+        args = parse("--adaptive")
+        adaptive_from_args(args, observer_settings(args))
+    for flag, value, error in [
+        ("--max-speed", "0", "--max-speed must be a positive number"),
+        ("--endurance", "-1", "--endurance must be a positive number"),
+        ("--goal-radius", "0", "goal_radius must be"),
+        ("--stale-time", "nan", "stale_time must be a positive number"),
+    ]:
+        args = parse("--adaptive", "--flow", "double_gyre", flag, value)
+        with pytest.raises(ValueError, match=error):
+            adaptive_from_args(args, observer_settings(args))
