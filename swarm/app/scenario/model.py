@@ -115,7 +115,11 @@ class ObserverSpec:
     miss: float | None = None
     every: int | None = None
     seed: int | None = None
-    flow: str | None = None  # the domain a moving field of view bounces in
+    flow: str | None = None  # the domain a moving (or adaptive) field of view stays in
+    adaptive: bool = False  # flies by the coverage policy (docs/coverage.md)
+    max_speed: float | None = None  # adaptive only: domain units per world time unit
+    max_turn_rate: float | None = None  # adaptive only: rad per world time unit
+    endurance: float | None = None  # adaptive only: world time aloft
 
 
 @dataclass(frozen=True)

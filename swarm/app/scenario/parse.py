@@ -52,7 +52,10 @@ FIELDS: Mapping[str, tuple[str, ...]] = MappingProxyType(
             "window", "seed", "solver",
         ),
         "fusion": ("id", "min_observed"),
-        "observer": ("id", "fov", "fov_velocity", "noise", "miss", "every", "seed", "flow"),
+        "observer": (
+            "id", "fov", "fov_velocity", "noise", "miss", "every", "seed", "flow", "adaptive",
+            "max_speed", "max_turn_rate", "endurance",
+        ),
         "glider": ("id", "start", "noise", "seed", "flow"),
         "process": ("name", "role", "swarm", "exec", "args", "zenoh", "ready", "oneshot", "env"),
         "security": ("certs", "extra", "hosts"),
@@ -302,6 +305,18 @@ def _observer(t: Table, world: WorldSpec | None) -> ObserverSpec:
     miss = t.number("miss", minimum=0.0)
     if miss is not None and miss >= 1.0:
         raise ScenarioError(t.name("miss"), f"must be in [0, 1), got {miss}")
+    adaptive = t.boolean("adaptive", False)
+    if adaptive and flow is None:
+        raise ScenarioError(
+            t.name("adaptive"),
+            "an adaptive observer needs a flow to fly in: give flow, or a [world]",
+        )
+    limits = {
+        key: t.number(key, positive=True) for key in ("max_speed", "max_turn_rate", "endurance")
+    }
+    for key, value in limits.items():
+        if value is not None and not adaptive:
+            raise ScenarioError(t.name(key), "only an adaptive observer (adaptive = true) flies")
     return ObserverSpec(
         id=t.ident("id", required=True),
         fov=fov,  # type: ignore[arg-type]
@@ -310,7 +325,9 @@ def _observer(t: Table, world: WorldSpec | None) -> ObserverSpec:
         miss=miss,
         every=t.integer("every", minimum=1),
         seed=t.integer("seed", minimum=0),
-        flow=flow if velocity is not None else None,
+        flow=flow if velocity is not None or adaptive else None,
+        adaptive=adaptive,
+        **limits,
     )
 
 

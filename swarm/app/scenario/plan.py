@@ -155,7 +155,12 @@ def _observer(c: _Context, o: ObserverSpec) -> ProcessPlan:
     args: list[object] = ["observer", "--id", o.id, "--fov", *o.fov]
     if o.fov_velocity is not None:
         # A moving field of view bounces within the domain of its flow (--flow).
-        args += ["--fov-velocity", *o.fov_velocity, *_optional(("--flow", o.flow))]
+        args += ["--fov-velocity", *o.fov_velocity]
+    args += _optional(("--flow", o.flow))
+    if o.adaptive:
+        args += ["--adaptive"]
+        args += _optional(("--max-speed", o.max_speed), ("--max-turn-rate", o.max_turn_rate))
+        args += _optional(("--endurance", o.endurance))
     args += _optional(("--noise", o.noise), ("--miss", o.miss))
     args += _optional(("--every", o.every), ("--seed", o.seed))
     return c.node("observer", o.id, args, rf"observer {re.escape(o.id)} ready")
