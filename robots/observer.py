@@ -324,7 +324,6 @@ def adaptive_from_args(
     """The pilot and its zenoh link that --adaptive asks for; ValueError naming the flag."""
     if settings.bounds is None:
         raise ValueError("--adaptive needs the domain: give --flow or --domain")
-    period_x = make_flow(args.flow).period[0] if args.flow is not None else None
     xmin, xmax, ymin, ymax = settings.fov
     (dx0, dx1), (dy0, dy1) = settings.bounds
     if not (xmin < xmax and ymin < ymax):
@@ -335,7 +334,9 @@ def adaptive_from_args(
         settings.observer_id,
         (xmax - xmin, ymax - ymin),
         settings.bounds,
-        adaptive_observer.settings_from_args(args, period_x),
+        # A periodic x is flown as a wall: a field of view across the seam would be two
+        # rectangles, which an ObservationBatch cannot say (as a bouncing one).
+        adaptive_observer.settings_from_args(args, period_x=None),
     )
     return pilot, adaptive_observer.AdaptiveLink(pilot)
 

@@ -156,6 +156,12 @@ def test_two_adaptive_observers_keep_apart_and_are_fused(
             for t in late
         ]
     )
+    below = int((share < SHARED_BELOW).sum())
+    arm = "claims ignored" if ignore_claims else "claims"
+    print(
+        f"\n{arm}: from t = 3, o2 sees {share.mean():.0%} of o1's view on average; "
+        f"below {SHARED_BELOW:.0%} at {below} of {len(share)} times"
+    )  # docs/coverage.md quotes this line (pytest -s)
     if ignore_claims:  # the control: the test can tell claims that work from none
         assert share.mean() > 0.5, share.round(2)
     else:

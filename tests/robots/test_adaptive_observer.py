@@ -330,7 +330,8 @@ def test_the_flags_make_the_pilot_and_bad_ones_are_refused_by_name():
     args = parse("--adaptive", "--flow", "bickley_jet", "--max-speed", "2.5", "--endurance", "40")
     pilot, link = adaptive_from_args(args, observer_settings(args))
     assert pilot.motion.max_speed == 2.5 and pilot.motion.endurance == 40.0
-    assert pilot.adaptive.period_x == make_flow("bickley_jet").period[0] and link.observer is pilot
+    assert make_flow("bickley_jet").period[0] is not None
+    assert pilot.adaptive.period_x is None and link.observer is pilot  # the seam is a wall
     assert pilot.grid.nx == 40 and default_grid(BOX) == (40, 20)
     with pytest.raises(ValueError, match="needs the domain"):
         args = parse("--adaptive")
