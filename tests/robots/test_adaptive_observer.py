@@ -310,9 +310,16 @@ def test_the_link_refuses_malformed_and_forged_claims_and_goes_on(caplog):
     link.claims.put(keys.observer_claim_key("o3"), claim(observer="o2").to_bytes())  # forged
     link.claims.put("fleet/observer/o4/claim/x", claim(observer="o4").to_bytes())  # bad key
     link.sets.put(b"garbage")
+    link.statuses.put(keys.mission_status_key("1"), status("1", (1.5, 0.5)).to_bytes())
+    link.statuses.put(keys.mission_status_key("2"), b"\x01")
     with caplog.at_level("WARNING"):
         link.before()
-    assert link.rejections.counts == {"malformed_claim": 3, "malformed_sets": 1}
+    assert link.rejections.counts == {
+        "malformed_claim": 3,
+        "malformed_sets": 1,
+        "malformed_status": 1,
+    }
+    assert set(pilot.statuses) == {"1"}
     assert "rejected message (malformed_claim" in caplog.text
     assert pilot.claims == {}
     link.claims.put(keys.observer_claim_key("o2"), claim(observer="o2").to_bytes())
