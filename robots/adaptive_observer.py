@@ -353,6 +353,9 @@ class AdaptivePilot:
                 self.observer_id,
                 *self.centre,
             )
+        if not np.any(scores > 0):  # nothing is needed anywhere: hold where it is
+            self.target = self.state.centre
+            return
         self.target = coverage.choose_target(
             self.state,
             scores,

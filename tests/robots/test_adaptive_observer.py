@@ -244,6 +244,18 @@ def test_a_spent_battery_lands_it_it_sees_nothing_and_claims_nothing(gyre):
     assert pilot.aloft and pilot.claim() is not None
 
 
+def test_with_nothing_needed_anywhere_it_holds_where_it_is(gyre):
+    times, trajectory = gyre
+    nothing = AdaptiveSettings(
+        max_speed=0.5, max_turn_rate=math.pi,
+        weights=coverage.NeedWeights(confidence=0.0, stale=0.0, boundary=0.0),
+    )  # fmt: skip
+    observer, pilot = make_observer("o1", (1.2, 1.7, 0.5, 0.8), nothing)
+    pilot.take_sets(sets_of(np.arange(600), trajectory[0], times[0]))
+    views = {observer.step(truth_at(i, times[i], trajectory[i])).field_of_view for i in range(10)}
+    assert views == {(1.2, 1.7, 0.5, 0.8)}  # not off to the first cell of the grid
+
+
 def overlap(a, b) -> float:
     """Shared area of two rectangles over the area of the first."""
     w = max(0.0, min(a[1], b[1]) - max(a[0], b[0]))
