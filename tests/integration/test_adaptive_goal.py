@@ -106,6 +106,10 @@ def test_the_goal_draws_it_a_claim_keeps_it_off_and_a_gone_observer_claims_nothi
     token.undeclare()
     arrived = [math.dist(centre(step(k, claim=False).field_of_view), GOAL) for k in range(40, 70)]
     assert min(arrived) < 0.06, np.round(arrived, 2)  # the grid's cell is 0.05
+    print(  # docs/coverage.md quotes this line (pytest -s)
+        f"\nfrom the goal: {min(held_off[20:]):.2f}..{max(held_off[20:]):.2f} while claimed, "
+        f"{min(arrived):.2f} at the closest after the claimer left"
+    )
 
     # The mission ends: nothing is needed anywhere any more, so o1 holds where it is.
     status = schemas.MissionStatus(**{**status.__dict__, "state": "reached"})
