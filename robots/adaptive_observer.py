@@ -13,6 +13,8 @@ and from the fused positions in the sets (what the fleet saw). Its claim (target
 rectangle) goes out on ``fleet/observer/<id>/claim``; the others' claims, while fresh and
 their observer present, go to coverage.choose_target. ``AdaptiveLink`` is the zenoh side
 (robots.observer.serve's extras). docs/coverage.md "Live observers" has the rules.
+
+Over 600 lines: the pilot, its link and its flags are one feature, in that order.
 """
 
 from __future__ import annotations
@@ -646,12 +648,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def settings_from_args(args: argparse.Namespace, period_x: float | None) -> AdaptiveSettings:
     """The AdaptiveSettings the flags ask for; ValueError naming the flag."""
     confidence, stale, boundary, goal = args.weights
-    for flag, value in (("--max-speed", args.max_speed), ("--max-turn-rate", args.max_turn_rate)):
+    positive = [
+        ("--max-speed", args.max_speed),
+        ("--max-turn-rate", args.max_turn_rate),
+        ("--stale-time", args.stale_time),
+        ("--reach-time", args.reach_time),
+        ("--goal-radius", args.goal_radius),
+    ]
+    if args.endurance is not None:
+        positive.append(("--endurance", args.endurance))
+    for flag, value in positive:
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{flag} must be a positive number, got {value}")
+    for flag, value in (("--weights", min(args.weights)), ("--claim-timeout", args.claim_timeout)):
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{flag} must be non-negative numbers, got {value}")
+    if args.grid is not None and min(args.grid) < 1:
+        raise ValueError(f"--grid needs at least 1 x 1 cells, got {args.grid}")
     endurance = math.inf if args.endurance is None else args.endurance
-    if not endurance > 0 or math.isnan(endurance):
-        raise ValueError(f"--endurance must be a positive number, got {args.endurance}")
     return AdaptiveSettings(
         max_speed=args.max_speed,
         max_turn_rate=args.max_turn_rate,

@@ -355,11 +355,15 @@ def test_the_flags_make_the_pilot_and_bad_ones_are_refused_by_name():
     with pytest.raises(ValueError, match="needs the domain"):
         args = parse("--adaptive")
         adaptive_from_args(args, observer_settings(args))
+    args = parse("--adaptive", "--flow", "double_gyre", "--weights", "1", "-1", "0", "0")
+    with pytest.raises(ValueError, match="--weights must be non-negative numbers"):
+        adaptive_from_args(args, observer_settings(args))
     for flag, value, error in [
         ("--max-speed", "0", "--max-speed must be a positive number"),
         ("--endurance", "-1", "--endurance must be a positive number"),
-        ("--goal-radius", "0", "goal_radius must be"),
-        ("--stale-time", "nan", "stale_time must be a positive number"),
+        ("--goal-radius", "0", "--goal-radius must be a positive number"),
+        ("--stale-time", "nan", "--stale-time must be a positive number"),
+        ("--claim-timeout", "-1", "--claim-timeout must be non-negative"),
     ]:
         args = parse("--adaptive", "--flow", "double_gyre", flag, value)
         with pytest.raises(ValueError, match=error):
