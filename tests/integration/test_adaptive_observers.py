@@ -26,7 +26,10 @@ TIMEOUT = 3 * DEFAULT_TIMEOUT
 DT, RATE, STEPS = 0.1, 10.0, 60  # 6 s of world time 0..6
 FOV1 = (0.3, 0.8, 0.3, 0.6)  # 0.5 x 0.3 each: together 15% of the domain
 FOV2 = (0.5, 1.0, 0.35, 0.65)  # 50% of FOV1 shared
-SHARED_BELOW, MOST = 0.25, 0.8  # from t = 3: below 25% shared at 80% of the times
+# From t = 3, with claims: o2 sees less than half of o1's view at 90% of the times, and
+# under 30% of it on average (with the claims ignored: 98%). Repeated runs give one of two
+# outcomes, by timing: 6-8% on average (most runs) or 19%, peaking at 31%.
+SHARED_BELOW, MOST, MEAN_BELOW = 0.5, 0.9, 0.3
 
 
 class Inbox:
@@ -166,6 +169,7 @@ def test_two_adaptive_observers_keep_apart_and_are_fused(
         assert share.mean() > 0.5, share.round(2)
     else:
         assert np.mean(share < SHARED_BELOW) >= MOST, share.round(2)
+        assert share.mean() < MEAN_BELOW, share.round(2)
     first = inbox.batches["o1"][times[0]].field_of_view
     assert first == FOV1 and shared(FOV1, FOV2) > 0.5  # they did start together
 
