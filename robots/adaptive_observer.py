@@ -645,6 +645,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def stray_flags(args: argparse.Namespace) -> list[str]:
+    """The adaptive flags given a value other than their default without --adaptive (a
+    mistake: they would do nothing)."""
+    parser = argparse.ArgumentParser(add_help=False)
+    add_arguments(parser)
+    defaults = vars(parser.parse_args([]))
+    return [
+        "--" + dest.replace("_", "-")
+        for dest, default in defaults.items()
+        if dest != "adaptive" and getattr(args, dest) != default
+    ]
+
+
 def settings_from_args(args: argparse.Namespace, period_x: float | None) -> AdaptiveSettings:
     """The AdaptiveSettings the flags ask for; ValueError naming the flag."""
     confidence, stale, boundary, goal = args.weights

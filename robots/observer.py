@@ -3,8 +3,9 @@
 For every K-th world step it reports the truth's particles inside a rectangle, each
 detected with probability 1 - P, at its position plus Gaussian noise, as an
 ObservationBatch on ``fleet/observer/<id>/observations``. The field of view may move,
-bouncing off the domain's edges. ``Observer`` is the zenoh-free sensor; ``serve`` runs it
-with robots.sensors (docs/sensors.md: the queue of truths, the history)."""
+bouncing off the domain's edges, or with ``--adaptive`` be flown by a pilot
+(robots.adaptive_observer, docs/coverage.md). ``Observer`` is the zenoh-free sensor;
+``serve`` runs it with robots.sensors (docs/sensors.md: the queue of truths, the history)."""
 
 from __future__ import annotations
 
@@ -356,6 +357,10 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 2
     pilot = link = None
+    stray = adaptive_observer.stray_flags(args) if not args.adaptive else []
+    if stray:
+        log.error("%s: only with --adaptive (without it, nothing flies)", ", ".join(stray))
+        return 2
     if args.adaptive:
         try:
             pilot, link = adaptive_from_args(args, settings)

@@ -22,6 +22,7 @@ from robots.adaptive_observer import (
     goal_proximity,
     live_claims,
     live_goals,
+    stray_flags,
 )
 from robots.flows import DoubleGyre, advect, make_flow, uniform_particles
 from robots.observer import Observer, ObserverSettings, adaptive_from_args, add_arguments
@@ -358,6 +359,11 @@ def test_the_flags_make_the_pilot_and_bad_ones_are_refused_by_name():
     args = parse("--adaptive", "--flow", "double_gyre", "--weights", "1", "-1", "0", "0")
     with pytest.raises(ValueError, match="--weights must be non-negative numbers"):
         adaptive_from_args(args, observer_settings(args))
+    assert stray_flags(parse("--max-speed", "2", "--weights", "1", "0", "1", "1")) == [
+        "--max-speed",
+        "--weights",
+    ]
+    assert stray_flags(parse("--max-speed", "0.5")) == []  # the default: harmless
     for flag, value, error in [
         ("--max-speed", "0", "--max-speed must be a positive number"),
         ("--endurance", "-1", "--endurance must be a positive number"),
