@@ -258,7 +258,7 @@ def ari_vs_offline_truth(
         return out
     kept, trajectory = truth_trajectory(steps, final.ids)
     out["particles"] = int(kept.size)
-    n_sets = int(estimator_params.get("n_sets", 3))
+    n_sets = final.n_sets  # the count the fusion gave (chosen by it with n_sets "auto")
     if kept.size < max(n_sets, 2):
         out["why"] = f"{kept.size} world particles in the final sets"
         return out

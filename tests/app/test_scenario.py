@@ -394,6 +394,26 @@ def test_estimator_params_are_those_of_the_fusion_flags():
     assert {k: made[k] for k in wanted} == wanted
 
 
+def test_an_automatic_count_reaches_the_fusion_with_its_largest_count():
+    """n_sets = "auto" launches the fusion with --n-sets auto --max-sets K, and the
+    fusion's estimator is the one the scenario describes."""
+    fusion = _subcommand_module("fusion")
+    s = sc.from_dict(
+        with_changes(
+            ("estimator", {"n_sets": "auto", "max_sets": 6}), ("fusion", {"min_observed": 6})
+        )
+    )
+    assert (s.estimator.n_sets, s.estimator.max_sets, s.estimator.largest_count) == ("auto", 6, 6)
+    plan = next(p for p in sc.plan(s) if p.role == "fusion")
+    argv = [str(a) for a in plan.argv]
+    assert argv[argv.index("--n-sets") + 1] == "auto" and argv[argv.index("--max-sets") + 1] == "6"
+    made = fusion.make_estimator(_parse(fusion, plan.argv[4:])).get_params()
+    wanted = s.estimator.estimator_params()
+    assert {k: made[k] for k in wanted} == wanted
+    fixed = next(p for p in sc.plan(sc.from_dict(with_changes())) if p.role == "fusion")
+    assert "--max-sets" not in fixed.argv  # a fixed count: the fusion's own default is moot
+
+
 @pytest.mark.parametrize("path", DEPLOY_FILES, ids=lambda p: p.name)
 def test_deploy_files_are_valid(path):
     s = sc.load(path)
@@ -513,6 +533,23 @@ ERRORS = [
     ("n_sets > features", [(("estimator", "n_features"), 2)], "estimator.n_sets", "n_features = 2"),
     ("n_sets > particles", [(("estimator", "n_sets"), 60), (("estimator", "n_features"), 100)],
      "estimator.n_sets", "60 sets for 50 particles"),
+    ("n_sets word", [(("estimator", "n_sets"), "three")],
+     "estimator.n_sets", 'expected a positive integer or "auto"'),
+    ("max_sets without auto", [(("estimator", "max_sets"), 5)],
+     "estimator.max_sets", 'applies to n_sets = "auto" only'),
+    ("max_sets 1", [(("estimator", "n_sets"), "auto"), (("estimator", "max_sets"), 1)],
+     "estimator.max_sets", "at least 2"),
+    ("max_sets = features",
+     [(("estimator", "n_sets"), "auto"), (("estimator", "max_sets"), 8),
+      (("estimator", "n_features"), 8), (("fusion",), {"min_observed": 10})],
+     "estimator.max_sets", "needs more features than that (n_features = 8)"),
+    ("max_sets > particles",
+     [(("estimator", "n_sets"), "auto"), (("estimator", "max_sets"), 60),
+      (("fusion",), {"min_observed": 60})],
+     "estimator.max_sets", "60 sets for 50 particles"),
+    ("min_observed below max_sets",
+     [(("estimator", "n_sets"), "auto"), (("estimator", "max_sets"), 12)],
+     "estimator.max_sets", "fusion.min_observed (10) must be at least estimator.max_sets (12)"),
     ("kernel", [(("estimator", "kernel"), "laplace")], "estimator.kernel", "expected one of"),
     ("solver", [(("estimator", "solver"), "magic")], "estimator.solver", "nystrom, exact"),
     ("scale_eps", [(("estimator", "scale_eps"), "yes")],

@@ -11,6 +11,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from estimator.set_count import AUTO
 from robots import flows
 from swarm.app import certs
 from swarm.app.scenario import tables
@@ -72,7 +73,8 @@ class ReplaySpec:
 class EstimatorSpec:
     """The fusion's estimator flags; defaults are those of the ``swarm fusion`` contract."""
 
-    n_sets: int = 3
+    n_sets: int | str = 3  # or "auto": the count chosen from the spectrum, up to max_sets
+    max_sets: int = 10
     kernel: str = "gaussian"
     sigma: float = 0.75
     eps: float = 1e-5
@@ -88,6 +90,7 @@ class EstimatorSpec:
         """Keyword arguments of estimator.OnlineCoherentSets for these flags."""
         return dict(
             n_sets=self.n_sets,
+            max_sets=self.max_sets,
             kernel=self.kernel,
             sigma=self.sigma,
             eps=self.eps,
@@ -98,6 +101,11 @@ class EstimatorSpec:
             solver=self.solver,
             random_state=self.seed,
         )
+
+    @property
+    def largest_count(self) -> int:
+        """The most sets the estimator can give: n_sets, or max_sets with "auto"."""
+        return self.max_sets if self.n_sets == AUTO else int(self.n_sets)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from types import MappingProxyType
 from typing import Any
 
 from estimator.kernels import KERNELS
+from estimator.set_count import AUTO
 from estimator.solvers import SOLVERS
 from robots import flows
 from robots.world import LAYOUTS
@@ -48,8 +49,8 @@ FIELDS: Mapping[str, tuple[str, ...]] = MappingProxyType(
         "router": ("id", "listen", "connect", "args"),
         "world": ("id", "flow", "particles", "layout", "dt", "rate", "steps", "seed", "model_seed"),
         "estimator": (
-            "n_sets", "kernel", "sigma", "eps", "scale_eps", "centre", "n_features", "period_x",
-            "window", "seed", "solver",
+            "n_sets", "max_sets", "kernel", "sigma", "eps", "scale_eps", "centre", "n_features",
+            "period_x", "window", "seed", "solver",
         ),
         "fusion": ("id", "min_observed"),
         "observer": (
@@ -228,8 +229,10 @@ def _estimator(e: Table | None, world: WorldSpec | None) -> EstimatorSpec | None
         return None
     e.known(FIELDS["estimator"])
     defaults = EstimatorSpec()
+    n_sets = _n_sets(e, defaults)
     estimator = EstimatorSpec(
-        n_sets=e.integer("n_sets", minimum=1, default=defaults.n_sets),
+        n_sets=n_sets,
+        max_sets=_max_sets(e, n_sets, defaults),
         kernel=e.choice("kernel", KERNELS, default=defaults.kernel),
         sigma=e.number("sigma", positive=True, default=defaults.sigma),
         eps=e.number("eps", positive=True, default=defaults.eps),
@@ -241,18 +244,45 @@ def _estimator(e: Table | None, world: WorldSpec | None) -> EstimatorSpec | None
         seed=e.integer("seed", minimum=0, default=defaults.seed),
         solver=e.choice("solver", SOLVERS, default=defaults.solver),
     )
-    if estimator.n_sets > estimator.n_features:
-        raise ScenarioError(
-            e.name("n_sets"),
-            f"{estimator.n_sets} sets need at least as many features "
+    count = estimator.largest_count
+    count_key = e.name("max_sets" if estimator.n_sets == AUTO else "n_sets")
+    if estimator.n_sets == AUTO and count >= estimator.n_features:
+        raise ScenarioError(  # the gap after max_sets must be solved: one more eigenvalue
+            count_key,
+            f'n_sets = "auto" up to {count} sets needs more features than that '
             f"(n_features = {estimator.n_features})",
         )
-    if world is not None and estimator.n_sets > world.n_particles:
+    if count > estimator.n_features:
         raise ScenarioError(
-            e.name("n_sets"),
-            f"{estimator.n_sets} sets for {world.n_particles} particles (world.particles)",
+            count_key,
+            f"{count} sets need at least as many features (n_features = {estimator.n_features})",
+        )
+    if world is not None and count > world.n_particles:
+        raise ScenarioError(
+            count_key, f"{count} sets for {world.n_particles} particles (world.particles)"
         )
     return estimator
+
+
+def _n_sets(e: Table, defaults: EstimatorSpec) -> int | str:
+    """A positive integer, or "auto" (the count chosen from the spectrum)."""
+    if e.get("n_sets") == AUTO:
+        return AUTO
+    if isinstance(e.get("n_sets"), str):
+        raise ScenarioError(
+            e.name("n_sets"), f'expected a positive integer or "auto", got {e.get("n_sets")!r}'
+        )
+    count: int = e.integer("n_sets", minimum=1, default=defaults.n_sets)
+    return count
+
+
+def _max_sets(e: Table, n_sets: int | str, defaults: EstimatorSpec) -> int:
+    if n_sets != AUTO and e.get("max_sets") is not None:
+        raise ScenarioError(
+            e.name("max_sets"), 'applies to n_sets = "auto" only; remove it or set n_sets = "auto"'
+        )
+    count: int = e.integer("max_sets", minimum=2, default=defaults.max_sets)
+    return count
 
 
 def _period_x(e: Table, world: WorldSpec | None) -> float | None:
@@ -437,13 +467,14 @@ def _wait_for(s: Table) -> tuple[tuple[str, str], ...]:
 def _check_fusion(estimator: EstimatorSpec | None, fusion: FusionSpec | None) -> None:
     if estimator is None and fusion is None:
         return
-    n_sets = (estimator or EstimatorSpec()).n_sets
+    spec = estimator or EstimatorSpec()
+    n_sets, count_key = spec.largest_count, "max_sets" if spec.n_sets == AUTO else "n_sets"
     min_observed = (fusion or FusionSpec()).min_observed
     if min_observed < n_sets:
-        where = "fusion.min_observed" if fusion is not None else "estimator.n_sets"
+        where = "fusion.min_observed" if fusion is not None else f"estimator.{count_key}"
         raise ScenarioError(
             where,
-            f"fusion.min_observed ({min_observed}) must be at least estimator.n_sets "
+            f"fusion.min_observed ({min_observed}) must be at least estimator.{count_key} "
             f"({n_sets}): the estimator needs as many particles as sets",
         )
 

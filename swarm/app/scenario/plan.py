@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 
+from estimator.set_count import AUTO
 from swarm.app import access, certs
 from swarm.app.scenario.model import (
     EstimatorSpec,
@@ -140,6 +141,7 @@ def _fusion(
     c: _Context, e: EstimatorSpec, f: FusionSpec, stats_file: str | Path | None
 ) -> ProcessPlan:
     args: list[object] = ["fusion", "--id", f.id, "--n-sets", e.n_sets]
+    args += ["--max-sets", e.max_sets] if e.n_sets == AUTO else []
     args += ["--kernel", e.kernel, "--sigma", e.sigma, "--eps", e.eps]
     args += [] if e.scale_eps else ["--no-scale-eps"]
     args += ["--centre"] if e.centre else []
