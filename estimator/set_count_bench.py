@@ -14,6 +14,7 @@ setting was chosen on (estimator/set_count.py); the others were first run after 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import time
@@ -188,13 +189,23 @@ def update_cost(n_particles: int, *, max_sets: int, patience: int, seed: int) ->
 
 
 def run_benchmark(
-    names: tuple[str, ...], *, max_sets: int, patience: int, seed: int, cost_particles: int = 0
+    names: tuple[str, ...],
+    *,
+    max_sets: int,
+    patience: int,
+    seed: int,
+    cost_particles: int = 0,
+    sigma: float | None = None,
 ) -> dict[str, Any]:
+    """Every named case; ``sigma`` replaces each case's kernel width (a sensitivity check:
+    the count a flow shows may depend on the scale the kernel resolves)."""
     started = time.perf_counter()
     cases = {}
     for case in CASES:
         if case.name in names:
             log.info("case %s", case.name)
+            if sigma is not None:
+                case = dataclasses.replace(case, params={**case.params, "sigma": sigma})
             cases[case.name] = run_case(case, max_sets=max_sets, patience=patience, seed=seed)
     return {
         "criterion": (
@@ -206,6 +217,7 @@ def run_benchmark(
         "max_sets": max_sets,
         "settle_by": SETTLE_BY,
         "seed": seed,
+        "sigma_override": sigma,
         "cases": cases,
         "recovered": [name for name, c in cases.items() if c["recovered"]],
         "not_recovered": [name for name, c in cases.items() if not c["recovered"]],
@@ -291,6 +303,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="particles, landmarks, k-means "
                         "(default: 0)")  # fmt: skip
+    parser.add_argument(
+        "--sigma",
+        type=float,
+        metavar="WIDTH",
+        help="replace every case's kernel width, in its flow's length units, to see how the "
+        "count depends on the scale the kernel resolves (default: each case's own)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -298,12 +317,15 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--max-sets must be at least 2 and --patience at least 1")
     if args.cost_particles < 0:
         raise ValueError(f"--cost-particles must be >= 0, got {args.cost_particles}")
+    if args.sigma is not None and not (math.isfinite(args.sigma) and args.sigma > 0):
+        raise ValueError(f"--sigma must be a positive width, got {args.sigma}")
     results = run_benchmark(
         tuple(args.cases),
         max_sets=args.max_sets,
         patience=args.patience,
         seed=args.seed,
         cost_particles=args.cost_particles,
+        sigma=args.sigma,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, results)
@@ -313,7 +335,8 @@ def run(args: argparse.Namespace) -> int:
     for name, case in results["cases"].items():
         print(
             f"{name:32s} truth {case['truth']:2d}  final {case['final']:2d}  settled at "
-            f"{case['settled_at']}  {'recovered' if case['recovered'] else 'NOT recovered'}"
+            f"{case['settled_at']}  {'recovered' if case['recovered'] else 'NOT recovered'}  "
+            f"rho^2 {', '.join(f'{v:.3f}' for v in case['final_eigenvalues'][:5])}"
         )
     cost = results["update_cost"]
     if cost is not None:
