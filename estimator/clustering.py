@@ -98,8 +98,8 @@ def _sums(points: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, n
 def _partials(points_t: np.ndarray, centers: np.ndarray) -> np.ndarray:
     """|p - c|^2 - |p|^2 for every centre (rows) and point (columns). The points come
     transposed (d x n, contiguous; LocalPoints makes the copy once): the product on them
-    measured about a fifth faster than on the transposed view of an n x d array
-    (tools/update_pieces.py)."""
+    measured faster than on the transposed view of an n x d array, the more so the more
+    points (tools/update_pieces.py)."""
     partial: np.ndarray = (-2.0 * centers) @ points_t
     partial += (centers * centers).sum(axis=1)[:, None]
     return partial

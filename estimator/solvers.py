@@ -21,6 +21,9 @@ SOLVERS = ("nystrom", "exact")
 PRECISIONS = {"single": np.float32, "double": np.float64}
 """Floating types of the Nystrom solver's n x m blocks (the m x m algebra is always double)."""
 
+FEATURE_BLOCK_ROWS = 8192
+"""Rows of the kernel block made at a time (8192 x 100 in single precision: 3 MiB)."""
+
 # Landmark Gram eigenvalues below this fraction of the largest are dropped: they carry
 # rounding noise, and the eps regulariser makes their contribution negligible anyway. A
 # snapshot's features in single precision keep fewer: its features are scaled by
@@ -144,7 +147,15 @@ class NystromMap:
 
     def __call__(self, points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
         projection: np.ndarray = self.projection.astype(dtype, copy=False)
-        return self.kernel.gram(points, self.landmarks, dtype) @ projection
+        out = np.empty((points.shape[0], projection.shape[1]), dtype)
+        # Block by block: each kernel block is used while it is still in the cache, instead
+        # of an n x m block written to memory and read back (tools/update_pieces.py).
+        for start in range(0, points.shape[0], FEATURE_BLOCK_ROWS):
+            rows = slice(start, start + FEATURE_BLOCK_ROWS)
+            np.matmul(
+                self.kernel.gram(points[rows], self.landmarks, dtype), projection, out=out[rows]
+            )
+        return out
 
 
 class NystromSolver:

@@ -7,6 +7,8 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
   solver uses gemm (estimator.solvers.feature_products);
 - the k-means search's product on the transposed view of an n x d array and on a
   contiguous d x n copy: the clustering keeps the copy (estimator.clustering._partials);
+- a snapshot's features Phi = k(Y, Z) R from one n x m kernel block and block by block:
+  the solver goes block by block (estimator.solvers.NystromMap);
 - a warm-started Lloyd run on every point with a full search each step and with the
   bounded searches of estimator.clustering.LocalPoints.
 
@@ -67,7 +69,16 @@ def main(argv: list[str] | None = None) -> int:
         points = points_type(values, previous_labels)
         lloyd_on(points, centres_of(points.previous_sums(3), previous_centres))
 
+    feature_map = estimator.solver_.feature_map
+    projection = feature_map.projection.astype(np.float32)
+    snapshot = trajectory[-1]
+
+    def features_whole() -> None:
+        feature_map.kernel.gram(snapshot, feature_map.landmarks, np.float32) @ projection
+
     rows = {
+        "features, one n x m block": features_whole,
+        "features, block by block": lambda: feature_map(snapshot, np.float32),
         "Phi^T Phi, syrk": lambda: scipy.linalg.blas.ssyrk(1.0, features, trans=1, lower=1),
         "Phi^T Phi, gemm": lambda: features.T @ features,
         "search product, transposed view": lambda: values[:3] @ (-2.0 * values.T),
