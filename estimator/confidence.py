@@ -79,8 +79,29 @@ def membership_confidence(
     values: np.ndarray, centers: np.ndarray, temperature: float = TEMPERATURE
 ) -> np.ndarray:
     """(n,) confidence of each point's set (the module doc): ``confidence_of`` the soft
-    assignment, whose top probability is 1 / (sum of the weights)."""
-    total = _weights(values, centers, temperature).sum(axis=1)
+    assignment, whose top probability is 1 / (sum of the weights).
+
+    The same arithmetic as ``boundary_margins`` and ``_weights``, one centre at a time on
+    contiguous rows: every update computes it for every tracked particle, and the
+    (n, k) layout's per-row steps measured slower (tools/update_pieces.py)."""
+    if not temperature > 0:
+        raise ValueError(f"temperature must be positive, got {temperature!r}")
+    scores = (-2.0 * centers) @ values.T  # (k, n): |v - c|^2 - |v|^2 less |c|^2
+    scores += (centers * centers).sum(axis=1)[:, None]
+    nearest = np.zeros(values.shape[0], dtype=np.intp)
+    best = scores[0].copy()
+    for j in range(1, centers.shape[0]):
+        closer = scores[j] < best  # the first of equal centres, as argmin
+        nearest[closer] = j
+        np.minimum(best, scores[j], out=best)
+    gaps = ((centers[:, None, :] - centers[None]) ** 2).sum(axis=2)
+    inverse = np.divide(1.0, gaps, out=np.zeros_like(gaps), where=gaps > 0)
+    total = np.zeros(values.shape[0])
+    for j in range(centers.shape[0]):
+        margin = (scores[j] - best) * inverse[nearest, j]
+        margin[nearest == j] = 0.0  # exactly, whatever the rounding
+        margin *= -1.0 / temperature
+        total += np.exp(margin, out=margin)
     return _rescaled(1.0 / total, centers.shape[0])
 
 

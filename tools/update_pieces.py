@@ -9,6 +9,8 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
   contiguous d x n copy: the clustering keeps the copy (estimator.clustering._partials);
 - a snapshot's features Phi = k(Y, Z) R from one n x m kernel block and block by block:
   the solver goes block by block (estimator.solvers.NystromMap);
+- the membership confidence through the (n, k) soft assignment and one centre at a time
+  (estimator.confidence.membership_confidence);
 - a warm-started Lloyd run on every point with a full search each step and with the
   bounded searches of estimator.clustering.LocalPoints.
 
@@ -29,6 +31,7 @@ from estimator import OnlineCoherentSets
 from estimator.benchmark import particle_trajectory
 from estimator.blas import limited_blas
 from estimator.clustering import LocalPoints, centres_of, lloyd_on
+from estimator.confidence import membership_confidence, soft_assignment
 
 
 def median_ms(work: Callable[[], object], repeats: int) -> float:
@@ -63,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     estimator.partial_fit(trajectory[-1])
     values = estimator.eigenfunctions_
     features = estimator.solver_.features_x.astype(np.float32)
+    centres = estimator.cluster_centers_
     values_t = np.ascontiguousarray(values.T)  # made once per k-means, as LocalPoints does
 
     def warm_lloyd(points_type: type[LocalPoints]) -> None:
@@ -83,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         "Phi^T Phi, gemm": lambda: features.T @ features,
         "search product, transposed view": lambda: values[:3] @ (-2.0 * values.T),
         "search product, contiguous copy": lambda: values[:3] @ values_t,
+        "confidence, (n, k) weights": lambda: soft_assignment(values, centres).max(axis=1),
+        "confidence, one centre at a time": lambda: membership_confidence(values, centres),
         "warm Lloyd, full searches": lambda: warm_lloyd(FullSearches),
         "warm Lloyd, bounded searches": lambda: warm_lloyd(LocalPoints),
     }
