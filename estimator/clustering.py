@@ -300,11 +300,7 @@ class LocalPoints:
     def overlap(self, centers: np.ndarray, n_sets: int) -> np.ndarray:
         if self.previous is None:
             raise ValueError("no previous clustering")
-        labels = self.nearest(centers)
-        counts = np.zeros((n_sets, n_sets), dtype=np.int64)
-        kept = self.previous < n_sets  # a previous clustering with more sets: not kept
-        np.add.at(counts, (labels[kept], self.previous[kept]), 1)
-        return counts
+        return overlap_counts(self.nearest(centers), self.previous, n_sets)
 
 
 @dataclass(frozen=True)
@@ -358,17 +354,24 @@ def kmeans_plusplus(points: np.ndarray, n_sets: int, rng: np.random.Generator) -
     probability proportional to the squared distance to the nearest centre so far (the
     greedy variant finds much better optima than plain k-means++ when some sets are small)."""
     n_trials = 2 + int(np.log(n_sets))
+    points_t = np.ascontiguousarray(points.T)  # squared distances by coordinate rows
+
+    def squared_distances(to: np.ndarray) -> np.ndarray:  # (len(to), n)
+        out = (points_t[0] - to[:, :1]) ** 2
+        for axis in range(1, points_t.shape[0]):
+            out += (points_t[axis] - to[:, axis : axis + 1]) ** 2
+        return out
+
     centers = np.empty((n_sets, points.shape[1]))
     centers[0] = points[rng.integers(points.shape[0])]
-    nearest = ((points - centers[0]) ** 2).sum(axis=1)
+    nearest = squared_distances(centers[:1])[0]
     for j in range(1, n_sets):
         total = nearest.sum()
         if total <= 0:  # fewer distinct points than sets: repeat one
             centers[j:] = centers[0]
             break
         candidates = rng.choice(points.shape[0], size=n_trials, p=nearest / total)
-        distances = ((points[None, :, :] - points[candidates][:, None, :]) ** 2).sum(axis=2)
-        potentials = np.minimum(nearest[None, :], distances)
+        potentials = np.minimum(nearest[None, :], squared_distances(points[candidates]))
         best = int(potentials.sum(axis=1).argmin())
         centers[j] = points[candidates[best]]
         nearest = potentials[best]
@@ -389,10 +392,15 @@ def label_mapping(labels: np.ndarray, previous: np.ndarray, n_sets: int) -> np.n
     """``mapping[j]``: the number set j takes, that of the previous set it overlaps most
     (one-to-one, maximising the total overlap). ``previous`` may have had another number of
     sets: its numbers from ``n_sets`` up are not kept (every number stays below n_sets)."""
-    overlap = np.zeros((n_sets, n_sets), dtype=np.int64)
+    return mapping_of(overlap_counts(labels, previous, n_sets))
+
+
+def overlap_counts(labels: np.ndarray, previous: np.ndarray, n_sets: int) -> np.ndarray:
+    """Counts [label, previous label] (n_sets x n_sets); a previous clustering with more
+    sets has its numbers from n_sets up left out."""
     kept = previous < n_sets
-    np.add.at(overlap, (labels[kept], previous[kept]), 1)
-    return mapping_of(overlap)
+    pairs = labels[kept] * n_sets + previous[kept]
+    return np.bincount(pairs, minlength=n_sets * n_sets).reshape(n_sets, n_sets)
 
 
 def mapping_of(overlap: np.ndarray) -> np.ndarray:
