@@ -247,6 +247,7 @@ class LocalPoints:
         if last is not None and np.array_equal(last.centers, centers):
             return last
         bounds, k = self._bounds, centers.shape[0]
+        self._changes = (None, 0)  # set again below when counted
         moved = np.inf
         if bounds is not None and bounds.centers.shape == centers.shape:
             moved = float(np.sqrt(((centers - bounds.centers) ** 2).sum(axis=1)).max())
