@@ -147,7 +147,7 @@ class NystromMap:
 
     def __call__(self, points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
         projection: np.ndarray = self.projection.astype(dtype, copy=False)
-        out = np.empty((points.shape[0], projection.shape[1]), dtype)
+        out: np.ndarray = np.empty((points.shape[0], projection.shape[1]), dtype)
         # Block by block: each kernel block is used while it is still in the cache, instead
         # of an n x m block written to memory and read back (tools/update_pieces.py).
         for start in range(0, points.shape[0], FEATURE_BLOCK_ROWS):
