@@ -2,23 +2,23 @@
 area, scored against the estimate that sees every particle.
 
 Protocol, per flow (the double gyre and the Bickley jet with the settings of Table I,
-estimator/table1.py, at fewer particles):
+estimator/table1.py, at fewer particles; the tank gyre of estimator/calibration.py, held out):
 
-- the particles are advected over the paper's horizon at the paper's snapshot step; their
-  positions at t = 0 are known for all of them (the seeding: the estimator's reference);
+- the particles are advected over the flow's horizon at its snapshot step; their positions
+  at t = 0 are known for all of them (the seeding: the estimator's reference);
 - four observers whose rectangles together cover at most ``COVERAGE`` of the domain: the
   static arm keeps them at the centres of the domain's quadrants (today's layout, shrunk to
-  that area); the adaptive arm starts there and flies them with robots.coverage (need map
-  from the latest estimate's confidence and labels and from the time each particle was last
-  seen; claims shared between the four so they do not converge);
+  that area); the adaptive arms start there and fly them with robots.coverage (a need map
+  from what the observers have seen: how long each particle has been unseen, put where it
+  is expected now; claims shared between the four so they do not converge);
 - after every snapshot the online estimator is given the positions of the particles inside
   some field of view and NaN for the others; its labels are scored (adjusted Rand index)
   against those of the same estimator given every particle at that snapshot (the
   full-observation truth);
 - reported: the ARI over time, at the end and averaged over the last tenth of the run, the
-  particles never seen, and the target of issue 14: the adaptive arm reaches the static
-  arm's final ARI in half the horizon, or ends at least ``GAIN`` higher. When it does not,
-  the JSON says by how much it missed.
+  particles never seen, the measured trust in the predictions, and the target of issue 14:
+  the adaptive arm reaches the static arm's final ARI in half the horizon, or ends at least
+  ``GAIN`` higher. When it does not, the JSON says by how much it missed.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator import calibration
 from estimator.table1 import FLOW_TITLES, FLOW_UNITS, FULL_CASES, Case, advected, scores
 from robots import coverage
 from swarm.wire.jsonio import write_json
@@ -45,41 +46,92 @@ OBSERVERS = (2, 2)
 """Columns x rows of the static layout (one observer per quadrant, as deploy/ has it)."""
 GAIN = 0.1
 """The other half of the target: the adaptive arm's final ARI this much above static's."""
+TRUST_AGES = (0.25, 0.5, 1.0, 2.0)
+"""Ages (in units of the flow's stale_time) at which the JSON reports the measured trust."""
 ARMS = ("static", "adaptive")
 """The two rows of the issue: today's layout, and the policy with its designed weights."""
 
 
+WHERE = ("last_seen", "reckoned", "field", "model")
+"""Where an arm expects each particle: where it was last seen (or seeded); by dead reckoning
+along its last measured velocity (robots.coverage.ReckoningGain); along a flow field learned
+from the observed tracks (robots.coverage.VelocityField); or where the flow really carries
+it (in this simulation the model is the flow itself: an oracle, an upper bound)."""
+
+
 @dataclass(frozen=True)
 class Arm:
-    """How one arm flies: ``adaptive`` or held at the static layout; the need weights
-    (None: robots.coverage's defaults, 1 each) and where the need is put (``model``: at
-    the particles' positions from the flow model since they were last seen, which in this
-    simulation is the flow itself, so an upper bound; else where they were last seen)."""
+    """How one arm flies: ``adaptive`` or held at the static layout; the weights of the
+    confidence and boundary needs (staleness always weighs 1); where the need is put
+    (``where``, one of WHERE); and whether each particle's need is placed in proportion to
+    the measured trust in its predicted position (robots.coverage.CatchRate) and spread
+    over the domain for the rest (``trusted``)."""
 
     adaptive: bool
     why: str
     confidence: float = 1.0
     boundary: float = 1.0
-    model: bool = False
+    where: str = "last_seen"
+    trusted: bool = False
+
+    def __post_init__(self) -> None:
+        if self.where not in WHERE:
+            raise ValueError(f"where must be one of {', '.join(WHERE)}, got {self.where!r}")
 
 
 ARM_SETTINGS = {
     "static": Arm(False, "today's layout: one observer per quadrant, held"),
-    "adaptive": Arm(True, "the policy as designed: confidence, staleness and boundary, 1 each"),
-    "adaptive_no_confidence": Arm(True, "ablation: without the confidence term", confidence=0.0),
-    "adaptive_model": Arm(
-        True, "ablation: need at the flow model's positions (a perfect model here)", model=True
-    ),
-    "adaptive_model_stale_only": Arm(
+    "adaptive": Arm(
         True,
-        "ablation: flow model's positions, staleness only",
+        "the policy: staleness only, put where a flow field learned from the observed tracks "
+        "carries each particle, in proportion to the measured trust in that prediction",
         confidence=0.0,
         boundary=0.0,
-        model=True,
+        where="field",
+        trusted=True,
+    ),
+    "adaptive_untrusted": Arm(
+        True,
+        "ablation: the policy with every prediction trusted fully",
+        confidence=0.0,
+        boundary=0.0,
+        where="field",
+    ),
+    "adaptive_reckoned": Arm(
+        True,
+        "ablation: the policy with dead reckoning along each particle's last velocity "
+        "instead of the learned field",
+        confidence=0.0,
+        boundary=0.0,
+        where="reckoned",
+        trusted=True,
+    ),
+    "adaptive_with_confidence": Arm(
+        True,
+        "ablation: the policy with the first policy's confidence and boundary needs, 1 each",
+        where="field",
+        trusted=True,
+    ),
+    "first_policy": Arm(
+        True,
+        "the first policy (the adaptive arm until the learned field): confidence, staleness "
+        "and boundary, 1 each, at the last-seen positions",
+    ),
+    "first_policy_no_confidence": Arm(
+        True, "ablation of the first policy: without the confidence term", confidence=0.0
+    ),
+    "oracle_stale_only": Arm(
+        True,
+        "upper bound: staleness only at the particles' true positions (a perfect flow model)",
+        confidence=0.0,
+        boundary=0.0,
+        where="model",
     ),
 }
-"""Every arm the bench runs: the two rows, and ablations that say where the policy's
-strength and weakness come from (chosen after the first measurement: not a held-out test)."""
+"""Every arm the bench runs: the two rows of the issue, ablations of the policy, the first
+policy and one of its ablations (kept so that its measurement stays visible), and an
+oracle that bounds what a flow model could give. The policy's settings were chosen on the
+double gyre and the Bickley jet; the tank gyre was run once, after that choice."""
 
 
 @dataclass(frozen=True)
@@ -130,12 +182,33 @@ CASES = {
         reach_time=4.0,
     ),
 }
-QUICK_PARTICLES = {"double_gyre": "uniform:800", "bickley_jet": "grid:48:15"}
+# Held out: the tank gyre (estimator/calibration.py's held-out case: the paper's tank, 3
+# sets, sigma 1.25), added after the policy was chosen on the two flows above and run once.
+# Its limits follow the same rules as theirs, fixed before that run: the observer crosses the
+# domain's long side in a fifth of the horizon (4.5 m in 30 s: 0.15 m/s, 0.6 of the gyre's
+# top speed of 0.25 m/s; the double gyre's 0.5 and the jet's 2.5 do the same), turns half a
+# circle in a fortieth of it (the jet's pi per day; pi / 3.75 rad/s), the grid's cells are
+# 0.1 m, and the staleness and reach times are a tenth of the horizon.
+HELD_OUT = {
+    "tank": CoverageCase(
+        calibration.HELD_OUT["tank"],
+        max_speed=0.15,
+        max_turn_rate=math.pi / 3.75,
+        grid=(45, 30),
+        stale_time=15.0,
+        reach_time=15.0,
+    ),
+}
+CASES = {**CASES, **HELD_OUT}
+TITLES = {**FLOW_TITLES, "tank": calibration.TITLES["tank"]}
+UNITS = {**FLOW_UNITS, "tank": ("m", "s")}
+QUICK_PARTICLES = {"double_gyre": "uniform:800", "bickley_jet": "grid:48:15", "tank": "uniform:800"}
 
 
 def quick(case: CoverageCase) -> CoverageCase:
-    """Tests and CI: fewer particles and a snapshot every 0.5 time units."""
-    small = replace(case.case, particles=QUICK_PARTICLES[case.case.name], dt=0.5)
+    """Tests and CI: fewer particles and a snapshot every 5 of the flow's steps (every 0.5
+    time units on the double gyre and the jet, every 5 s in the tank)."""
+    small = replace(case.case, particles=QUICK_PARTICLES[case.case.name], dt=case.case.dt * 5)
     return replace(case, case=small)
 
 
@@ -156,7 +229,10 @@ def run_arm(
     trajectory: np.ndarray,
     truth: np.ndarray,
 ) -> dict[str, Any]:
-    """One arm over the run: ARI per snapshot, particles never seen, the observers' path."""
+    """One arm over the run: ARI per snapshot, particles never seen, the observers' path.
+
+    What the observers know is only what they saw (the tracks, the learned gain, field and
+    catch rate, all updated after each snapshot); ``where="model"`` alone reads the flow."""
     case = setup.case
     flow = case.flow()
     bounds, period_x = flow.bounds, flow.period[0]
@@ -173,8 +249,22 @@ def run_arm(
     ]
     targets = [s.centre for s in states]
     n = trajectory.shape[1]
-    last_seen = np.full(n, -np.inf)
-    last_position = trajectory[0].copy()
+    tracks = coverage.seed_tracks(trajectory[0], times[0])
+    gain = coverage.ReckoningGain.empty(case.dt, case.horizon)
+    field = coverage.VelocityField.empty(grid, setup.stale_time)
+    catch = coverage.CatchRate.empty(case.dt, case.horizon)
+    expected = trajectory[0].copy()  # where each particle is expected at the last snapshot
+
+    def predicted(i: int, dt: float) -> np.ndarray:
+        """Where each particle is expected at snapshot i, from what was known at i - 1."""
+        if arm.where == "model":
+            return trajectory[i]
+        if arm.where == "field":
+            return field.advance(expected, dt, bounds, period_x) if dt > 0 else expected
+        if arm.where == "reckoned":
+            return coverage.predicted_positions(tracks, gain, times[i], bounds, period_x)
+        return tracks.position
+
     estimator = case.estimator("online")
     estimator.partial_fit(trajectory[0])
     confidence = labels = None
@@ -184,19 +274,18 @@ def run_arm(
     for i in range(1, len(times)):
         dt = times[i] - times[i - 1]
         if arm.adaptive:
-            age = times[i - 1] - last_seen
+            age = tracks.age(times[i - 1])
             boundary: np.ndarray | None = (
                 None if labels is None else coverage.boundary_fraction(labels, neighbours)
             )
             need = coverage.particle_need(confidence, age, boundary, weights)
-            window = coverage.window_scores(
-                coverage.need_map(
-                    trajectory[i - 1] if arm.model else last_position, need, grid, period_x
-                ),
-                grid,
-                motion,
-                period_x,
-            )
+            where = predicted(i - 1, 0.0)
+            if arm.trusted:
+                trust = catch.rate(times[i - 1] - tracks.known_at)
+                needs = coverage.trusted_need_map(where, need, trust, grid, period_x)
+            else:
+                needs = coverage.need_map(where, need, grid, period_x)
+            window = coverage.window_scores(needs, grid, motion, period_x)
             for k, state in enumerate(states):
                 claims = np.array([t for j, t in enumerate(targets) if j != k])
                 targets[k] = coverage.choose_target(
@@ -204,23 +293,37 @@ def run_arm(
                 )
                 states[k] = coverage.step_towards(state, targets[k], motion, dt, bounds, period_x)
         seen = np.zeros(n, dtype=bool)
+        hoped = np.zeros(n, dtype=bool)  # expected inside a field of view
+        ahead = predicted(i, dt) if arm.trusted else None
         for state in states:
             if coverage.aloft(state, motion):
                 seen |= coverage.inside(trajectory[i], state.centre, motion, period_x)
-        snapshot = np.where(seen[:, None], trajectory[i], np.nan)
-        last_seen[seen] = times[i]
-        last_position[seen] = trajectory[i][seen]
+                if ahead is not None:
+                    hoped |= coverage.inside(ahead, state.centre, motion, period_x)
+        if arm.trusted:
+            catch = catch.learn(times[i] - tracks.known_at, hoped, seen)
+        if arm.where == "reckoned":
+            gain = gain.learn(tracks, trajectory[i], seen, times[i], period_x)
+        if arm.where == "field":
+            field = field.learn(tracks, trajectory[i], seen, times[i], dt, dt, period_x)
+            expected = field.advance(expected, dt, bounds, period_x)  # with the new data
+            expected[seen] = trajectory[i][seen]
+        tracks = coverage.observe(tracks, trajectory[i], seen, times[i], dt, period_x)
         if seen.any():  # a snapshot that sees nothing says nothing: no update
-            estimator.partial_fit(snapshot)
+            estimator.partial_fit(np.where(seen[:, None], trajectory[i], np.nan))
         labels, confidence = estimator.labels_, estimator.confidence_
         ari[i - 1] = scores(truth[i - 1], labels)[0]
         seen_fraction[i - 1] = seen.mean()
         path[i - 1] = [s.centre for s in states]
+    ages = setup.stale_time * np.array(TRUST_AGES)
     return {
         "ari": ari,
         "seen_fraction": seen_fraction,
-        "never_seen": int(np.isneginf(last_seen).sum()),
+        "never_seen": int((~tracks.seen).sum()),
         "path": path,
+        "catch_rate": dict(zip(TRUST_AGES, catch.rate(ages).tolist(), strict=True))
+        if arm.trusted
+        else None,
     }
 
 
@@ -279,7 +382,7 @@ def run_flow(setup: CoverageCase, arms: tuple[str, ...], seeds: tuple[int, ...])
         "dt": case.dt,
         "n_sets": case.n_sets,
         "seeds": list(seeds),
-        "units": dict(zip(("length", "time"), FLOW_UNITS[case.name], strict=True)),
+        "units": dict(zip(("length", "time"), UNITS[case.name], strict=True)),
         "observers": OBSERVERS[0] * OBSERVERS[1],
         "fov": {"width": motion.width, "height": motion.height},
         "fov_area_fraction": OBSERVERS[0] * OBSERVERS[1] * motion.area / ((x1 - x0) * (y1 - y0)),
@@ -306,6 +409,7 @@ def run_flow(setup: CoverageCase, arms: tuple[str, ...], seeds: tuple[int, ...])
             "never_seen_fraction": float(np.mean(never)) / n,
             "mean_seen_fraction": float(np.mean([r["seen_fraction"].mean() for r in runs[arm]])),
             "path_first_seed": runs[arm][0]["path"],
+            "catch_rate_by_age_in_stale_times": [r["catch_rate"] for r in runs[arm]],
         }
     if "static" in arms:
         out["targets"] = {
@@ -353,7 +457,7 @@ def table(results: dict[str, Any]) -> str:
     for name, flow in results["flows"].items():
         for arm, a in flow["arms"].items():
             lines.append(
-                f"| {FLOW_TITLES[name]} | {arm} | {a['final_ari']:.3f} | "
+                f"| {TITLES[name]} | {arm} | {a['final_ari']:.3f} | "
                 f"{a['mean_ari_last_tenth']:.3f} | {a['never_seen']:.1f} of {flow['particles']} | "
                 f"{a['mean_seen_fraction']:.1%} |"
             )
@@ -365,7 +469,7 @@ def table(results: dict[str, Any]) -> str:
             when = "never" if reached is None else f"{reached:g} {unit}"
             seeds = sum(t["met_per_seed"])
             lines.append(
-                f"{FLOW_TITLES[name]}, {arm}: target {'MET' if t['met'] else 'MISSED'}: "
+                f"{TITLES[name]}, {arm}: target {'MET' if t['met'] else 'MISSED'}: "
                 f"reaches static's final ARI {t['static_final']:.3f} at {when} (half the "
                 f"horizon: {flow['horizon'] / 2:g}); final gain {t['gain']:+.3f} (needed "
                 f"{GAIN:+.1f}); met on {seeds} of {len(t['met_per_seed'])} seeds"
@@ -376,9 +480,12 @@ def table(results: dict[str, Any]) -> str:
 ARM_STYLES = {
     "static": ("#7f7f7f", "-"),
     "adaptive": ("#1f77b4", "-"),
-    "adaptive_no_confidence": ("#ff7f0e", "--"),
-    "adaptive_model": ("#2ca02c", ":"),
-    "adaptive_model_stale_only": ("#9467bd", "-."),
+    "adaptive_untrusted": ("#17becf", "--"),
+    "adaptive_reckoned": ("#bcbd22", "--"),
+    "adaptive_with_confidence": ("#e377c2", "-."),
+    "first_policy": ("#ff7f0e", "-"),
+    "first_policy_no_confidence": ("#ff7f0e", ":"),
+    "oracle_stale_only": ("#9467bd", ":"),
 }
 
 
@@ -396,7 +503,7 @@ def figure(results: dict[str, Any], path: Path) -> None:
         times = np.asarray(flow["times"])
         for arm, a in flow["arms"].items():
             colour, style = ARM_STYLES[arm]
-            width = 1.8 if arm in ARMS else 1.1
+            width = 2.0 if arm in ARMS else 1.1
             ax.plot(times, a["ari"], color=colour, ls=style, lw=width,
                     label=f"{arm} (never seen: {a['never_seen']:.1f})")  # fmt: skip
         if "static" in flow["arms"]:
@@ -410,7 +517,7 @@ def figure(results: dict[str, Any], path: Path) -> None:
         target = flow.get("targets", {}).get("adaptive")
         verdict_text = "" if target is None else f"; target {'met' if target['met'] else 'missed'}"
         ax.set_title(
-            f"{FLOW_TITLES[name]}: {flow['particles']} particles, {flow['observers']} observers, "
+            f"{TITLES[name]}: {flow['particles']} particles, {flow['observers']} observers, "
             f"{flow['fov_area_fraction']:.0%} of the domain, {len(flow['seeds'])} seeds"
             f"{verdict_text}",
             fontsize=9,

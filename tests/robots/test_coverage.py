@@ -149,3 +149,105 @@ def test_the_static_layout_is_one_centre_per_cell():
     assert coverage.static_layout(BOUNDS, MOTION, 2, 2) == [
         (0.5, 0.25), (1.5, 0.25), (0.5, 0.75), (1.5, 0.75),
     ]  # fmt: skip
+
+
+def close(actual, expected) -> None:
+    np.testing.assert_allclose(np.asarray(actual, float), np.asarray(expected, float), atol=1e-12)
+
+
+def test_wrapped_difference_goes_the_short_way_round_and_into_domain_wraps_and_clips():
+    a = np.array([[19.5, 0.0], [1.0, 0.0], [5.0, 1.0]])
+    b = np.array([[0.5, 1.0], [19.0, -1.0], [7.0, 0.0]])
+    close(coverage.wrapped_difference(a, b, 20.0), [[1.0, 1.0], [-2.0, -1.0], [2.0, -1.0]])
+    close(coverage.wrapped_difference(a, b)[0], [-19.0, 1.0])
+    bounds = ((0.0, 20.0), (-3.0, 3.0))
+    moved = coverage.into_domain(np.array([[-0.5, 4.0], [41.0, -5.0], [20.0, 0.0]]), bounds, 20.0)
+    close(moved, [[19.5, 3.0], [1.0, -3.0], [0.0, 0.0]])
+    walls = coverage.into_domain(np.array([[-0.5, 0.5], [2.5, 1.5]]), BOUNDS)
+    close(walls, [[0.0, 0.5], [2.0, 1.0]])
+
+
+def test_observe_measures_a_velocity_only_along_a_track():
+    tracks = coverage.seed_tracks(np.array([[1.9, 0.5], [1.0, 0.5], [0.5, 0.5]]))
+    assert np.all(np.isinf(tracks.age(0.0))) and not tracks.seen.any()
+    # At t = 0.1 the first two are seen: one crossed the periodic seam.
+    now = np.array([[0.1, 0.6], [1.05, 0.5], [np.nan, np.nan]])
+    tracks = coverage.observe(tracks, now, np.array([True, True, False]), 0.1, 0.1, 2.0)
+    close(tracks.velocity[:2], [[2.0, 1.0], [0.5, 0.0]])
+    assert np.isnan(tracks.velocity[2]).all()
+    close(tracks.age(0.3), [0.2, 0.2, np.inf])
+    # The second is seen again 0.3 later: a gap, no velocity until it is tracked again.
+    later = np.array([[np.nan, np.nan], [1.2, 0.5], [np.nan, np.nan]])
+    tracks = coverage.observe(tracks, later, np.array([False, True, False]), 0.4, 0.1, 2.0)
+    assert np.isnan(tracks.velocity[1]).all() and tracks.position[1].tolist() == [1.2, 0.5]
+    assert tracks.velocity[0].tolist() == pytest.approx([2.0, 1.0])
+    with pytest.raises(ValueError, match="not after the last one"):
+        coverage.observe(tracks, later, np.array([False, True, False]), 0.4, 0.1, 2.0)
+    with pytest.raises(ValueError, match="seed positions must be finite"):
+        coverage.seed_tracks(np.array([[np.nan, 0.0]]))
+
+
+def test_the_reckoning_gain_is_learned_from_resightings():
+    """Particles on a uniform drift hold their velocity: the gain is the age. Particles
+    whose velocity turns round half way (a gyre) end where they started: the gain falls
+    back to 0. Along a periodic axis a fast particle that went more than half round is
+    not taken to have gone backwards."""
+    rng = np.random.default_rng(2)
+    bins = coverage.ReckoningGain.empty(0.5, 10.0, min_pairs=5)
+    v = rng.normal(size=(50, 2))
+    start = rng.uniform(0, 20, size=(50, 2))
+    tracks = coverage.Tracks(start, np.zeros(50), np.ones(50, bool), v)
+    held = bins.learn(tracks, start + 3.0 * v, np.ones(50, bool), 3.0)
+    assert held.gain(np.array([3.0, 1.5, 0.0, 9.0])).tolist() == pytest.approx([3.0, 1.5, 0.0, 3.0])
+    back = bins.learn(tracks, start, np.ones(50, bool), 3.0)
+    assert back.gain(np.array([3.0])).tolist() == pytest.approx([0.0])
+    assert bins.gain(np.array([3.0])).tolist() == [0.0]  # no data: held where last known
+    fast = coverage.Tracks(np.array([[1.0, 0.0]] * 5), np.zeros(5), np.ones(5, bool),
+                           np.array([[6.0, 0.0]] * 5))  # fmt: skip
+    wound = bins.learn(fast, np.array([[13.0, 0.0]] * 5), np.ones(5, bool), 2.0, period_x=20.0)
+    assert wound.gain(np.array([2.0])).tolist() == pytest.approx([2.0])  # 12 east, not 8 west
+    expected = coverage.predicted_positions(fast, wound, 2.0, ((0.0, 20.0), (-3, 3)), 20.0)
+    assert expected[0].tolist() == pytest.approx([13.0, 0.0])
+
+
+def test_a_learned_field_carries_particles_as_the_flow_did():
+    """Observed tracks in a uniform flow (0.3, -0.1): the field learns it where it saw them
+    and carries particles along it; where nothing was seen it holds them."""
+    grid = coverage.Grid(BOUNDS, 20, 10)
+    rng = np.random.default_rng(4)
+    start = rng.uniform([0.0, 0.3], [1.0, 0.9], size=(400, 2))  # the left half only
+    velocity = np.array([0.3, -0.1])
+    tracks = coverage.seed_tracks(start)
+    field = coverage.VelocityField.empty(grid, memory=2.0)
+    everyone = np.ones(400, bool)
+    field = field.learn(tracks, start + 0.1 * velocity, everyone, 0.1, 0.1, 0.1)
+    here = np.array([[0.5, 0.6], [1.8, 0.2]])
+    close(field.velocity(here), [[0.3, -0.1], [0.0, 0.0]])
+    carried = field.advance(here, 0.5, BOUNDS)
+    close(carried, [[0.65, 0.55], [1.8, 0.2]])
+    # An old sample weighs less than a new one: after 2 time units a new velocity dominates.
+    later = coverage.observe(tracks, start + 0.1 * velocity, everyone, 0.1, 0.1)
+    faded = field.learn(later, later.position, np.zeros(400, bool), 2.1, 2.0, 0.1)
+    assert faded.sum_w.sum() == pytest.approx(400 * math.exp(-1.0))
+    with pytest.raises(ValueError, match="memory must be positive"):
+        coverage.VelocityField.empty(grid, 0.0)
+
+
+def test_the_catch_rate_is_the_share_of_predictions_seen_and_places_the_trusted_need():
+    rate = coverage.CatchRate.empty(1.0, 10.0, min_pairs=4)
+    assert rate.rate(np.array([5.0])).tolist() == [1.0]  # nothing measured: trusted
+    age = np.array([2.0] * 4 + [6.0] * 4 + [9.0])
+    inside = np.array([True] * 8 + [False])  # the last was not expected in view
+    seen = np.array([True, True, True, False, True, False, False, False, True])
+    rate = rate.learn(age, inside, seen)
+    assert rate.rate(np.array([2.0, 6.0, 4.0, 1.0, 8.0, np.inf])).tolist() == pytest.approx(
+        [0.75, 0.25, 0.5, 0.875, 0.25, 0.25]
+    )
+    grid = coverage.Grid(BOUNDS, 4, 2)
+    positions = np.array([[0.1, 0.1], [1.9, 0.9]])
+    placed = coverage.trusted_need_map(positions, np.array([1.0, 2.0]), np.array([1.0, 0.5]), grid)
+    assert placed.sum() == pytest.approx(3.0)
+    assert placed[0, 0] == pytest.approx(1.0 + 1.0 / 8) and placed[3, 1] == pytest.approx(
+        1.0 + 1.0 / 8
+    )
+    assert placed[1, 0] == pytest.approx(1.0 / 8)
