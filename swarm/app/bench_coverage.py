@@ -120,6 +120,11 @@ ARM_SETTINGS = {
     "first_policy_no_confidence": Arm(
         True, "ablation of the first policy: without the confidence term", confidence=0.0
     ),
+    "oracle_first_policy": Arm(
+        True,
+        "upper bound of the first policy: its three needs at the particles' true positions",
+        where="model",
+    ),
     "oracle_stale_only": Arm(
         True,
         "upper bound: staleness only at the particles' true positions (a perfect flow model)",
@@ -485,6 +490,7 @@ ARM_STYLES = {
     "adaptive_with_confidence": ("#e377c2", "-."),
     "first_policy": ("#ff7f0e", "-"),
     "first_policy_no_confidence": ("#ff7f0e", ":"),
+    "oracle_first_policy": ("#2ca02c", ":"),
     "oracle_stale_only": ("#9467bd", ":"),
 }
 
