@@ -558,7 +558,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help="fewer particles, a snapshot every 0.5 time units: tests and CI (default: off)",
+        help="fewer particles, a snapshot every 5 of the flow's steps: tests and CI (default: off)",
     )
     parser.add_argument(
         "--seeds",

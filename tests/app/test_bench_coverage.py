@@ -47,6 +47,30 @@ def test_static_and_adaptive_rows_on_the_double_gyre(tmp_path, capsys):
     assert "| double gyre | static |" in printed and "double gyre, adaptive: target" in printed
 
 
+@pytest.mark.slow
+def test_the_held_out_tank_and_the_measured_trust(tmp_path):
+    results, _ = run_quick(tmp_path, "--flows", "tank", "--arms", "static", "adaptive")
+    flow = results["flows"]["tank"]
+    assert flow["units"] == {"length": "m", "time": "s"} and flow["dt"] == pytest.approx(5.0)
+    assert flow["fov_area_fraction"] == pytest.approx(bench.COVERAGE)
+    assert flow["arms"]["static"]["catch_rate_by_age_in_stale_times"] == [None]
+    (trust,) = flow["arms"]["adaptive"]["catch_rate_by_age_in_stale_times"]
+    assert [float(age) for age in trust] == list(bench.TRUST_AGES)
+    assert all(0.0 <= rate <= 1.0 for rate in trust.values())
+    assert "tank gyre, adaptive: target" in bench.table(results)
+
+
+def test_an_arm_must_say_where_it_puts_the_need():
+    with pytest.raises(ValueError, match="where must be one of last_seen, reckoned"):
+        bench.Arm(True, "a typo", where="fields")
+    assert (
+        bench.ARM_SETTINGS["adaptive"].where == "field" and bench.ARM_SETTINGS["adaptive"].trusted
+    )
+    assert bench.ARM_SETTINGS["first_policy"] == bench.Arm(
+        True, bench.ARM_SETTINGS["first_policy"].why
+    )
+
+
 def test_the_verdict_says_by_how_much_it_missed():
     times = np.linspace(0.1, 10.0, 100)
     static = np.linspace(0.0, 0.5, 100)
