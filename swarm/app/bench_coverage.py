@@ -338,8 +338,19 @@ def reach_time(times: np.ndarray, ari: np.ndarray, level: float) -> float | None
     return None if hit.size == 0 else float(times[hit[0]])
 
 
+def stays_from(times: np.ndarray, ari: np.ndarray, level: float) -> float | None:
+    """The snapshot time from which ``ari`` stays at or above ``level`` to the end (None:
+    it ends below): unlike ``reach_time``, not carried by an early transient."""
+    below = np.flatnonzero(ari < level - 1e-12)
+    if below.size == 0:
+        return float(times[0])
+    return None if below[-1] == len(ari) - 1 else float(times[below[-1] + 1])
+
+
 def verdict(times: np.ndarray, static: np.ndarray, adaptive: np.ndarray) -> dict[str, Any]:
-    """The target of issue 14 on one flow, and by how much it was missed."""
+    """The target of issue 14 on one flow, and by how much it was missed. The time half
+    is judged at the first time the adaptive curve reaches static's final ARI, as the issue
+    words it; ``adaptive_stays_above_static_final_from`` says when it stays there."""
     horizon = float(times[-1])
     level = float(static[-1])
     reached = reach_time(times, adaptive, level)
@@ -351,6 +362,7 @@ def verdict(times: np.ndarray, static: np.ndarray, adaptive: np.ndarray) -> dict
         "gain": gain,
         "adaptive_reaches_static_final_at": reached,
         "static_reaches_own_final_at": reach_time(times, static, level),
+        "adaptive_stays_above_static_final_from": stays_from(times, adaptive, level),
         "reached_in_half_the_horizon": in_half,
         "gained_at_least": GAIN,
         "gain_met": gain >= GAIN,
@@ -472,11 +484,13 @@ def table(results: dict[str, Any]) -> str:
         for arm, t in flow.get("targets", {}).items():
             reached = t["adaptive_reaches_static_final_at"]
             when = "never" if reached is None else f"{reached:g} {unit}"
+            stays = t["adaptive_stays_above_static_final_from"]
+            after = "ends below it" if stays is None else f"stays above from {stays:g}"
             seeds = sum(t["met_per_seed"])
             lines.append(
                 f"{TITLES[name]}, {arm}: target {'MET' if t['met'] else 'MISSED'}: "
-                f"reaches static's final ARI {t['static_final']:.3f} at {when} (half the "
-                f"horizon: {flow['horizon'] / 2:g}); final gain {t['gain']:+.3f} (needed "
+                f"reaches static's final ARI {t['static_final']:.3f} at {when}, {after} (half "
+                f"the horizon: {flow['horizon'] / 2:g}); final gain {t['gain']:+.3f} (needed "
                 f"{GAIN:+.1f}); met on {seeds} of {len(t['met_per_seed'])} seeds"
             )
     return "\n".join(lines) + "\n"
@@ -504,7 +518,7 @@ def figure(results: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     flows = results["flows"]
-    fig, axes = plt.subplots(1, len(flows), figsize=(6.0 * len(flows), 4.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(flows), figsize=(6.0 * len(flows), 6.0), squeeze=False)
     for ax, (name, flow) in zip(axes.flat, flows.items(), strict=True):
         times = np.asarray(flow["times"])
         for arm, a in flow["arms"].items():
@@ -521,14 +535,21 @@ def figure(results: dict[str, Any], path: Path) -> None:
         ax.set_ylabel("ARI vs full observation (unitless)")
         ax.set_ylim(-0.05, 1.05)
         target = flow.get("targets", {}).get("adaptive")
-        verdict_text = "" if target is None else f"; target {'met' if target['met'] else 'missed'}"
+        verdict_text = ""
+        if target is not None:
+            stays = target["adaptive_stays_above_static_final_from"]
+            verdict_text = (
+                f"\nadaptive: target {'met' if target['met'] else 'missed'}, final gain "
+                f"{target['gain']:+.3f}, "
+                + ("ends below static's final" if stays is None else f"above it from {stays:g}")
+            )
         ax.set_title(
             f"{TITLES[name]}: {flow['particles']} particles, {flow['observers']} observers, "
             f"{flow['fov_area_fraction']:.0%} of the domain, {len(flow['seeds'])} seeds"
             f"{verdict_text}",
             fontsize=9,
         )
-        ax.legend(loc="lower right", fontsize=7)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
