@@ -84,6 +84,17 @@ def test_the_verdict_says_by_how_much_it_missed():
     assert higher["met"] and higher["gain_met"]
 
 
+def test_an_early_transient_reaches_but_does_not_stay():
+    times = np.arange(1.0, 11.0)
+    static = np.full(10, 0.3)
+    transient = np.array([0.5, 0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.4, 0.4, 0.35])
+    early = bench.verdict(times, static, transient)
+    assert early["adaptive_reaches_static_final_at"] == 1.0 and early["met"]
+    assert early["adaptive_stays_above_static_final_from"] == 8.0
+    assert bench.stays_from(times, np.full(10, 0.5), 0.3) == 1.0
+    assert bench.stays_from(times, np.append(np.full(9, 0.5), 0.1), 0.3) is None
+
+
 def test_repeated_seeds_are_refused(tmp_path):
     parser = argparse.ArgumentParser()
     bench.add_arguments(parser)
