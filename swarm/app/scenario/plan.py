@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 
+from estimator.set_count import AUTO
 from swarm.app import access, certs
 from swarm.app.scenario.model import (
     EstimatorSpec,
@@ -140,6 +141,7 @@ def _fusion(
     c: _Context, e: EstimatorSpec, f: FusionSpec, stats_file: str | Path | None
 ) -> ProcessPlan:
     args: list[object] = ["fusion", "--id", f.id, "--n-sets", e.n_sets]
+    args += ["--max-sets", e.max_sets] if e.n_sets == AUTO else []
     args += ["--kernel", e.kernel, "--sigma", e.sigma, "--eps", e.eps]
     args += [] if e.scale_eps else ["--no-scale-eps"]
     args += ["--centre"] if e.centre else []
@@ -155,7 +157,12 @@ def _observer(c: _Context, o: ObserverSpec) -> ProcessPlan:
     args: list[object] = ["observer", "--id", o.id, "--fov", *o.fov]
     if o.fov_velocity is not None:
         # A moving field of view bounces within the domain of its flow (--flow).
-        args += ["--fov-velocity", *o.fov_velocity, *_optional(("--flow", o.flow))]
+        args += ["--fov-velocity", *o.fov_velocity]
+    args += _optional(("--flow", o.flow))
+    if o.adaptive:
+        args += ["--adaptive"]
+        args += _optional(("--max-speed", o.max_speed), ("--max-turn-rate", o.max_turn_rate))
+        args += _optional(("--endurance", o.endurance))
     args += _optional(("--noise", o.noise), ("--miss", o.miss))
     args += _optional(("--every", o.every), ("--seed", o.seed))
     return c.node("observer", o.id, args, rf"observer {re.escape(o.id)} ready")
