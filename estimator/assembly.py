@@ -480,6 +480,17 @@ class SnapshotAssembler:
         self._generation += 1
         self._index = 0
 
+    def restart(self) -> None:
+        """Start again as a fresh assembler would, in a new generation: nothing tracked,
+        released or open, no live sources known (so the first snapshot released is the
+        reference whoever reported in it). The counters are kept. A shard of a sharded
+        fusion does this to assemble the sensors' history again from the reference its
+        peers hold (estimator.services.fusion, ``retrack_from``)."""
+        self.reset_tracking()
+        self._open.clear()
+        self._last_released = None
+        self._live, self._live_known, self._were_live = frozenset(), False, False
+
     # ------------------------------------------------------------------ release
 
     def _release_ready(self) -> list[Snapshot]:

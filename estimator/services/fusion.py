@@ -15,6 +15,8 @@ import queue
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from estimator.assembly import (
@@ -56,6 +58,17 @@ log = logging.getLogger(__name__)
 ROLE = "fusion"
 _STOP = object()
 _LIVE_CHANGED = object()
+_CATCH_UP = object()
+
+
+@dataclass(frozen=True)
+class _Retrack:
+    """Asked of the assembler thread: track again from world time ``t`` (``retrack_from``)."""
+
+    t: float
+    failed: Callable[[str], None] | None
+
+
 LEAVE_GRACE = 0.5  # s; a quarter of the 2 s a lost robot must be noticed in
 GAP_RETRIES = 4  # a gap's history asked again this many times while live sources are silent
 GAP_RETRY_S = 0.25  # s between those asks (a session reopens within milliseconds)
@@ -174,11 +187,19 @@ class FusionService:
             "sources": [],
         }
 
-    def reset_tracking(self) -> None:
-        """Forget the tracked particles: the next snapshot released is a new reference (a
-        sharded fusion's reducer asks it of shards that disagree on the reference)."""
-        with self._lock:
-            self.assembler.reset_tracking()
+    def retrack_from(self, t: float, failed: Callable[[str], None] | None = None) -> None:
+        """Track again from world time ``t``: in the assembler thread, the assembler starts
+        afresh and the sensors' history from ``t`` on is assembled again, the snapshot at
+        ``t`` the new reference (a shard of a sharded fusion whose reference is not the one
+        its peers hold; docs/sharding.md). ``failed(why)`` when the history lacks ``t``."""
+        self._inbox.put(_Retrack(t, failed))
+
+    def catch_up(self) -> None:
+        """Fetch the sensors' history after the fused time now and assemble what is
+        missing, in the assembler thread: a sharded fusion's reducer asks it of a shard
+        that lacks a world time its peers hold (a lost last batch, which no later message
+        reveals as a gap)."""
+        self._inbox.put(_CATCH_UP)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -440,6 +461,16 @@ class FusionService:
         self._replay_done.set()
         applied = -1
         while (item := self._inbox.get()) is not _STOP:
+            if item is _CATCH_UP:
+                log.info("catching up, as asked: fetching the history after the fused time")
+                with self._lock:
+                    self._counts["catch_ups"] += 1
+                self._fill_gap("the fused stream")
+                continue
+            if isinstance(item, _Retrack):
+                self._retrack(item)
+                applied = -1  # the live sources, forgotten by the restart, applied again
+                continue
             if item is not _LIVE_CHANGED and self._gaps.missed(item[0], item[1].seq):
                 self._fill_gap(item[0])
             released: list[Snapshot] = []
@@ -544,6 +575,35 @@ class FusionService:
             self._replay_history(missing, "gap filled")
         except Exception:
             log.exception("filling the gap in %s failed; going on with live data", source)
+
+    def _retrack(self, item: _Retrack) -> None:
+        """``retrack_from``, in the assembler thread (so no live message comes between)."""
+        key = time_key(item.t)
+        try:
+            answer = fetch_history(
+                self.session, item.t - schemas.TIME_QUANTUM, self.rejects,
+                timeout=self.history_timeout,
+            )  # fmt: skip
+            messages = [(s, m) for s, m in answer.messages if time_key(m.t) >= key]
+            why = None
+            if not any(time_key(m.t) == key for _, m in messages):
+                why = f"the sensors' history holds nothing at t={item.t:g}"
+        except Exception as exc:  # a closed session, a failed query: reported, not raised
+            why = f"{type(exc).__name__}: {exc}"
+        if why is not None:
+            log.warning("cannot track again from t=%g: %s", item.t, why)
+            with self._lock:
+                self._counts["retrack_failures"] += 1
+            if item.failed is not None:
+                item.failed(why)
+            return
+        with self._lock:
+            self.assembler.restart()
+            self._replayed = set()
+            self._counts["retracks"] += 1
+        self._catching_up.set()  # nothing dropped for backlog until caught up
+        log.info("tracking again from t=%g: %d messages of the history", item.t, len(messages))
+        self._replay_history(messages, "history assembled again")
 
     def _submit(self, snapshot: Snapshot, block: bool = False) -> None:
         if snapshot.reference or block or self._catching_up.is_set():
@@ -707,6 +767,11 @@ class FusionService:
                 "messages": counts.get("gap_messages", 0),
             },
             "unprocessed_at_exit": counts.get("unprocessed_at_exit", 0),
+            "retracks": {  # asked by a sharded fusion's reducer (docs/sharding.md)
+                "done": counts.get("retracks", 0),
+                "failed": counts.get("retrack_failures", 0),
+                "catch_ups": counts.get("catch_ups", 0),
+            },
             "republished_after_reconnect": counts.get("republished", 0),
             "update_ms": self.fuser.update_summary(),
             "stages_ms": self.stages.summary(),

@@ -23,6 +23,8 @@ from estimator.services.checkpoints import CheckpointWriter
 from estimator.services.fusion import FusionService
 from estimator.services.limits import add_limit_arguments, limits_from_args
 from estimator.services.shards import (
+    CATCH_UP_AFTER,
+    SKIP_AFTER,
     ReducerLoop,
     RemoteShard,
     ShardError,
@@ -193,6 +195,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         help="the reducer asks its shards for new snapshots this often (default: 0.02)",
     )
+    sh.add_argument(
+        "--catch-up-after",
+        type=float,
+        default=CATCH_UP_AFTER,
+        metavar="SECONDS",
+        help="a world time on some shards only: the reducer asks the others to fetch it "
+        "from the sensors' history after this long without their progress "
+        f"(default: {CATCH_UP_AFTER:g})",
+    )
+    sh.add_argument(
+        "--skip-after",
+        type=float,
+        default=SKIP_AFTER,
+        metavar="SECONDS",
+        help="and skips it for every shard (logged, counted) after this long without "
+        f"(default: {SKIP_AFTER:g})",
+    )
     asm = parser.add_argument_group("assembly")
     asm.add_argument(
         "--window",
@@ -285,6 +304,12 @@ def check_args(args: argparse.Namespace) -> None:
     if args.reduce is not None and args.reduce < 1:
         raise ValueError(f"--reduce must be >= 1, got {args.reduce}")
     positive_number("--poll", args.poll)
+    positive_number("--catch-up-after", args.catch_up_after)
+    if not args.skip_after >= args.catch_up_after:
+        raise ValueError(
+            f"--skip-after ({args.skip_after:g}) must be at least --catch-up-after "
+            f"({args.catch_up_after:g})"
+        )
     positive_int("--checkpoint-every", args.checkpoint_every)
     if not (math.isfinite(args.history_wait) and args.history_wait >= 0):
         raise ValueError(f"--history-wait must be a number >= 0, got {args.history_wait}")
@@ -422,7 +447,7 @@ def serve(
         if resume is not None:
             service.resume_from(*resume)
         if host is not None:
-            host.on_retrack = service.reset_tracking
+            host.on_retrack, host.on_catch_up = service.retrack_from, service.catch_up
         calls = None
         try:
             service.start()
@@ -470,7 +495,9 @@ def serve_reducer(args: argparse.Namespace, conf: zenoh.Config) -> int:
             )
             for i in range(n_shards)
         ]
-        loop = ReducerLoop(params, remotes)
+        loop = ReducerLoop(
+            params, remotes, catch_up_after=args.catch_up_after, skip_after=args.skip_after
+        )
         publisher = session.declare_publisher(keys.FUSION_SETS_KEY, encoding=schemas.ENCODING)
         token = declare_presence(session, "fusion", args.id)
         log.info("fusion ready (id %s, reducer of %d shards, %s sets)", args.id, n_shards,

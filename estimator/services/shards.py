@@ -16,6 +16,7 @@ zenoh edges.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import threading
@@ -54,6 +55,9 @@ log = logging.getLogger(__name__)
 
 KEEP = 256  # snapshots a shard holds for its reducer at most (older ones are dropped)
 CALL_TIMEOUT = 10.0  # s a reducer waits for one shard's answer
+CATCH_UP_AFTER = 5.0  # s a time may be on some shards only before the others catch up
+SKIP_AFTER = 60.0  # s without their progress before it is skipped by all
+MAX_RETRACKS = 3  # times the shards are asked to track again from one reference time
 NO_REFERENCE = -schemas.MAX_TIME  # the reference time a reducer's calls carry before it has one
 
 
@@ -77,6 +81,13 @@ def parse_shard(text: str) -> tuple[int, int]:
     if not sep or n_shards < 1 or not 0 <= shard < n_shards:
         raise ValueError(f"--shard must be I/N with 0 <= I < N, got {text!r}")
     return shard, n_shards
+
+
+def ids_digest(ids: np.ndarray) -> str:
+    """A short hash of a reference's particle ids: shards agree on a reference only if
+    their digests (and times and counts) are equal."""
+    data = np.ascontiguousarray(ids, dtype="<i8").tobytes()
+    return hashlib.blake2b(data, digest_size=8).hexdigest()
 
 
 def params_text(params: OnlineCoherentSets) -> str:
@@ -110,12 +121,16 @@ class ShardHost:
         self._current: float | None = None
         self.dropped = 0  # snapshots pushed out of ``keep``
         self.answered = 0
+        self.offered = 0  # snapshots handed over by the service: the reducer sees progress
         self.needs_restore = False  # restarted from a saved reference: the reducer rebuilds
         self.on_reference: Callable[[Snapshot], None] | None = None
         self.on_commit: Callable[[float, int], None] | None = None  # (t, next index)
-        # Asks the service for a new reference (FusionService.reset_tracking).
-        self.on_retrack: Callable[[], None] | None = None
-        self._retrack_after: float | None = None  # a reference is taken only after this t
+        # The service's FusionService.retrack_from(t, failed) and catch_up().
+        self.on_retrack: Callable[[float, Callable[[str], None]], None] | None = None
+        self.on_catch_up: Callable[[], None] | None = None
+        self._retracking: float | None = None  # asked to track again from this time
+        self._retrack_failed = ""  # why the last retrack failed
+        self._digest = ""
         self._current_index = 0
         self._committed: float | None = None  # the last time labelled, and the labels before
         self._prior_labels: np.ndarray | None = None
@@ -129,18 +144,19 @@ class ShardHost:
 
     def _set_reference(self, snapshot: Snapshot) -> None:
         self._reference, self._held = snapshot, OrderedDict()
+        self._digest = ids_digest(snapshot.ids)
         self._index = np.flatnonzero(snapshot.ids % self.n_shards == self.shard)
         self._worker, self._current = None, None
 
     def offer(self, snapshot: Snapshot) -> None:
         """A snapshot the service assembled (a reference starts a new tracking)."""
         with self._lock:
+            self.offered += 1
             if snapshot.reference:
-                after = self._retrack_after
-                if after is not None and snapshot.t <= after:
-                    self._retrack()  # too early: the reducer asked for a later one
-                    return
-                self._retrack_after = None
+                if self._retracking is not None and snapshot.t != self._retracking:
+                    log.warning("took t=%g as the reference, not t=%g as asked", snapshot.t,
+                                self._retracking)  # fmt: skip
+                self._retracking, self._retrack_failed = None, ""
                 self._set_reference(snapshot)
                 self.needs_restore = False
                 if self.on_reference is not None:
@@ -151,10 +167,23 @@ class ShardHost:
                 self._held.popitem(last=False)
                 self.dropped += 1
 
-    def _retrack(self) -> None:
+    def _retrack(self, t: float) -> None:
         if self.on_retrack is None:
-            raise ValueError("this shard cannot take a new reference")
-        self.on_retrack()
+            raise ValueError("this shard cannot track again")
+        self._retracking, self._retrack_failed = t, ""
+        self.on_retrack(t, self._retrack_refused)
+
+    def _retrack_refused(self, why: str) -> None:
+        with self._lock:
+            self._retrack_failed = f"cannot track again from t={self._retracking}: {why}"
+            self._retracking = None
+
+    def _status_detail(self) -> str:
+        if self.needs_restore:
+            return "needs restore"
+        if self._retracking is not None:
+            return f"retracking from t={self._retracking:g}"
+        return self._retrack_failed
 
     def answer(self, call: ShardCall) -> ShardAnswer:
         with self._lock:
@@ -173,9 +202,14 @@ class ShardHost:
         if reference is None:
             return self._reply(call, "not_ready", detail="no reference yet")
         if call.op == "retrack":
-            self._retrack_after = call.t
-            self._retrack()
-            log.info("new reference asked for, after t=%g", call.t)
+            self._retrack(call.t)
+            log.info("asked to track again from t=%g (the reference agreed on)", call.t)
+            return self._reply(call)
+        if call.op == "catch_up":
+            if self.on_catch_up is None:
+                raise ValueError("this shard cannot catch up")
+            self.on_catch_up()
+            log.info("asked to catch up: t=%g is on the other shards", call.t)
             return self._reply(call)
         if call.op == "status":
             times = np.array([t for t in self._held if t > call.t][: schemas.MAX_SHARD_TIMES])
@@ -186,7 +220,9 @@ class ShardHost:
                 times=times,
                 # Once the reducer works on this reference it has checked them: not resent.
                 params="" if call.reference_t == reference.t else self.params_json,
-                detail="needs restore" if self.needs_restore else "",
+                detail=self._status_detail(),
+                count=self.offered,
+                digest=self._digest,
             )
         if call.reference_t != reference.t:
             raise ValueError(f"this shard's reference is t={reference.t:g}")
@@ -550,7 +586,16 @@ class ReducerLoop:
         *,
         clock: Callable[[], float] = time.time,
         parallel: bool = True,
+        catch_up_after: float = CATCH_UP_AFTER,
+        skip_after: float = SKIP_AFTER,
+        monotonic: Callable[[], float] = time.monotonic,
     ):
+        if not 0 < catch_up_after <= skip_after:
+            raise ValueError(
+                f"catch_up_after must be > 0 and <= skip_after, got {catch_up_after:g} and "
+                f"{skip_after:g}"
+            )
+        self.catch_up_after, self.skip_after, self.monotonic = catch_up_after, skip_after, monotonic
         self.params = params
         self.params_json = params_text(params)
         self.parallel = parallel  # False: one shard after the other (to time each call)
@@ -561,14 +606,22 @@ class ReducerLoop:
         self.last_t = -np.inf
         self.counts = {
             "updates": 0, "references": 0, "skipped": 0, "shard_errors": 0, "calls": 0,
-            "restores": 0, "polls": 0, "retracks": 0,
+            "restores": 0, "polls": 0, "retracks": 0, "retracks_failed": 0, "catch_ups": 0,
+            "skipped_stalled": 0,
         }  # fmt: skip
         # Every shard asked at once: a round costs the slowest shard's time, not the sum.
         self._pool = ThreadPoolExecutor(max_workers=max(len(self.shards), 1))
         self.waiting = ""  # why the last poll fused nothing
         self.update_ms: list[float] = []
         self._labels: dict[int, np.ndarray] = {}  # each shard's last labels, to restore it
-        self._retrack_t: float | None = None  # the time after which new references were asked
+        # Agreeing on the reference: what each shard was asked to track again from, how
+        # often each time was asked, and the times some shard's history could not give.
+        self._asked: dict[int, float] = {}
+        self._asks: dict[float, int] = {}
+        self._unreachable: set[float] = set()
+        # A time some shards hold and others lack: since when, and the lacking shards'
+        # progress then (a stall is measured from their last snapshot, not the others').
+        self._stall: tuple[float, tuple[int, ...], float, bool] | None = None
 
     def fan_out(
         self, ask: Callable[[Any], Any], shards: Sequence[Any], counted: str = "calls"
@@ -597,12 +650,11 @@ class ReducerLoop:
         bad = [s.shard for s in statuses if s.params and s.params != self.params_json]
         if bad:
             raise ShardError(f"shards {bad} run other estimator parameters than the reducer")
-        references = {(s.reference_t, s.n) for s in statuses}
+        references = {(s.reference_t, s.n, s.digest) for s in statuses}
         if len(references) > 1:
-            self.waiting = f"shards disagree on the reference: {sorted(references)}"
-            self._retrack(statuses)
+            self._agree(statuses)
             return None
-        ((reference_t, n),) = references
+        ((reference_t, n, _),) = references
         assert reference_t is not None
         restarted = [s.shard for s in statuses if s.detail == "needs restore"]
         if reference_t != self.reference_t:
@@ -618,45 +670,110 @@ class ReducerLoop:
             self._restore([self.shards[i] for i in restarted])
             return None
         held = [set(s.times.tolist()) if s.times is not None else set() for s in statuses]
-        if not all(held):
+        if not any(held):
+            self._stall = None
             self.waiting = "waiting for every shard's next snapshot"
             return None
-        t = min(min(times) for times in held)
-        if not all(t in times for times in held):
-            # A shard already holds a later time: it never assembled this one.
-            self.counts["skipped"] += 1
-            log.warning("snapshot t=%g is not on every shard: skipped", t)
-            self.last_t = t
+        t = min(min(times) for times in held if times)
+        lacking = [i for i, times in enumerate(held) if t not in times]
+        if not lacking:
+            self._stall = None
+            return self._update(t)
+        if all(held[i] for i in lacking):
+            # Every shard that lacks it holds a later time: it never assembled this one.
+            self._skip(t, f"shards {lacking} assembled later times without it")
             return None
-        return self._update(t)
+        self._stalled(t, lacking, statuses)
+        return None
+
+    def _skip(self, t: float, why: str) -> None:
+        self.counts["skipped"] += 1
+        log.warning("snapshot t=%g skipped by every shard: %s", t, why)
+        self.last_t, self._stall = t, None
+
+    def _stalled(self, t: float, lacking: list[int], statuses: Sequence[ShardAnswer]) -> None:
+        """``t`` is on some shards and the ``lacking`` ones hold nothing later: they are
+        waited for while they make progress (a restarted shard replaying its history); after
+        ``catch_up_after`` s without, asked to catch up (fetch the sensors' history); after
+        ``skip_after`` s without, ``t`` is skipped by all (counted, and logged with why)."""
+        now = self.monotonic()
+        progress = tuple(statuses[i].count for i in lacking)
+        stall = self._stall
+        if stall is None or stall[0] != t or stall[1] != progress:
+            self._stall = (t, progress, now, False)
+            self.waiting = f"t={t:g} is not on shards {lacking} yet"
+            return
+        idle, asked = now - stall[2], stall[3]
+        if idle >= self.skip_after:
+            self.counts["skipped_stalled"] += 1
+            self._skip(t, f"shards {lacking} did not assemble it in {idle:.1f} s "
+                          f"(asked to catch up {'once' if asked else 'never'})")  # fmt: skip
+            return
+        if idle >= self.catch_up_after and not asked:
+            for i in lacking:
+                self.shards[i].t = t
+            self.fan_out(lambda shard: shard.ask("catch_up"), [self.shards[i] for i in lacking])
+            self.counts["catch_ups"] += len(lacking)
+            self._stall = (t, progress, stall[2], True)
+            log.warning("t=%g is on every shard but %s after %.1f s: asked them to catch up",
+                        t, lacking, idle)  # fmt: skip
+        self.waiting = f"t={t:g} is not on shards {lacking} ({idle:.1f} s without progress)"
 
     def _start(self, reference_t: float, n: int) -> None:
         reducer = Reducer(self.params, n, 2, fan_out=self.fan_out)
         for shard in self.shards:
             shard.t, shard.reference_t, shard.n = reference_t, reference_t, n
         reducer.start(self.shards)
+        self._asked.clear()
         if sum(shard.size for shard in self.shards) != n:
             raise ShardError("the shards' particles do not add up to the reference's")
         self.reducer, self.reference_t, self.last_t = reducer, reference_t, reference_t
         self.counts["references"] += 1
         log.info("reference at t=%g: %d particles over %d shards", reference_t, n, len(self.shards))
 
-    def _retrack(self, statuses: Sequence[ShardAnswer]) -> None:
-        """Shards that took different references (one missed the first snapshot): all are
-        asked to take their first reference after every time any of them holds, once per
-        disagreement (again only if they disagree on later references)."""
-        latest = max(s.reference_t or 0.0 for s in statuses)
-        if self._retrack_t is not None and latest <= self._retrack_t:
-            return  # asked already: waiting for the new references
-        after = max(
-            max([latest, *(s.times.tolist() if s.times is not None else [])]) for s in statuses
+    def _agree(self, statuses: Sequence[ShardAnswer]) -> None:
+        """Shards that took different references (one missed the world's first batch): the
+        reference agreed on is the earliest any of them took (the single fuser's, when it
+        got that batch), and every shard holding another is asked to assemble the sensors'
+        history again from that time. If some shard's history no longer reaches back to it,
+        the latest reference is agreed on instead. A time is asked at most MAX_RETRACKS
+        times; then the shards are left waiting (logged, counted)."""
+        busy = [s.shard for s in statuses if s.detail.startswith("retracking")]
+        for s in statuses:  # a retrack done: that shard may be asked again if need be
+            if s.shard not in busy and self._asked.get(s.shard) == s.reference_t:
+                del self._asked[s.shard]
+        for s in statuses:
+            if s.detail.startswith("cannot track again") and s.shard in self._asked:
+                self._unreachable.add(self._asked.pop(s.shard))
+                self.counts["retracks_failed"] += 1
+        times = sorted({s.reference_t for s in statuses if s.reference_t is not None})
+        reachable = [t for t in times if t not in self._unreachable]
+        self.waiting = "shards disagree on the reference: " + ", ".join(
+            f"{s.shard}: t={s.reference_t:g} n={s.n}" for s in statuses
         )
-        for shard in self.shards:
-            shard.t = after
-        self.fan_out(lambda shard: shard.ask("retrack"), self.shards)
-        self._retrack_t = after
-        self.counts["retracks"] += 1
-        log.warning("shards disagree on the reference: all asked for one after t=%g", after)
+        if busy or not reachable:
+            return
+        target = reachable[0] if times[0] not in self._unreachable else reachable[-1]
+        there = {(s.n, s.digest) for s in statuses if s.reference_t == target}
+        if len(there) == 1:  # the shards at that time agree: the others come over to it
+            asked = [s.shard for s in statuses if s.reference_t != target]
+        else:  # they do not (one took it incomplete): all assemble it from the history
+            asked = [s.shard for s in statuses]
+        asked = [i for i in asked if self._asked.get(i) != target]
+        if not asked:
+            return
+        if self._asks.get(target, 0) >= MAX_RETRACKS:
+            log.error("%s; t=%g asked %d times already: waiting", self.waiting, target,
+                      MAX_RETRACKS)  # fmt: skip
+            self._unreachable.add(target)
+            return
+        self._asks[target] = self._asks.get(target, 0) + 1
+        for i in asked:
+            self.shards[i].t = target
+            self._asked[i] = target
+        self.fan_out(lambda shard: shard.ask("retrack"), [self.shards[i] for i in asked])
+        self.counts["retracks"] += len(asked)
+        log.warning("%s; shards %s asked to track again from t=%g", self.waiting, asked, target)
 
     def _restore(self, shards: Sequence[RemoteShard]) -> None:
         assert self.reducer is not None and self.reducer.reference is not None

@@ -622,6 +622,7 @@ SHARD_OPS = (
     "commit",
     "restore",
     "retrack",
+    "catch_up",
 )
 SHARD_STATUSES = ("ok", "not_ready", "missing", "refused")
 MAX_SHARD_SIDE = 4096
@@ -647,6 +648,7 @@ _CALL_NEEDS = {
     "status": (),
     "restore": ("landmarks", "projection", "mean"),
     "retrack": (),
+    "catch_up": (),
 }
 
 
@@ -667,8 +669,10 @@ class ShardCall(Message):
     time ``t`` in the tracking that began with the reference at ``reference_t``, with the
     arrays that op needs (RULES say which). "restore" rebuilds a restarted shard from its
     saved reference: the reference landmarks, projection and feature mean, and its
-    particles' last labels. "retrack": forget the reference and take the first one after
-    world time ``t`` (shards that disagree on the reference)."""
+    particles' last labels. "retrack": assemble the sensors' history again from world
+    time ``t``, the snapshot at ``t`` the new reference (a shard whose reference is not the
+    one agreed on). "catch_up": fetch the history after the shard's fused time now (it
+    lacks a time its peers hold)."""
 
     KIND: ClassVar[str] = "shard_call"
     RULES: ClassVar[tuple[Rule, ...]] = (_call_complete,)
@@ -700,7 +704,10 @@ class ShardAnswer(Message):
     reference time, ``n`` (particles tracked), ``times`` (snapshots held, ascending) and
     ``params`` (the estimator's parameters as JSON, which the reducer's must equal), and
     ``detail`` "needs restore" from a shard restarted from its saved reference. The
-    reducer checks every array's shape against its own sizes (estimator.services.reducer)."""
+    reducer checks every array's shape against its own sizes (estimator.services.shards).
+    A status also carries ``count``, the snapshots the shard was handed so far (the
+    reducer's measure of its progress), and ``digest``, a hash of the reference's particle
+    ids (shards agree on a reference only if time, count and ids agree)."""
 
     KIND: ClassVar[str] = "shard_answer"
 
@@ -713,6 +720,7 @@ class ShardAnswer(Message):
     n: int = wire(Int(maximum=MAX_PARTICLES), default=0)
     count: int = wire(Int(maximum=MAX_PARTICLES), default=0)
     params: str = wire(Text(_MAX_STR), default="")
+    digest: str = wire(Text(_MAX_STR), default="")
     times: np.ndarray | None = wire(
         OrNone(Packed(F8, cap=lambda: MAX_SHARD_TIMES, checks=(finite,)), omit=True),
         default=None,

@@ -572,6 +572,30 @@ def test_reset_tracking_makes_the_next_snapshot_a_new_reference():
     assert new_ref.ids.tolist() == [2, 3]
 
 
+def test_restart_assembles_earlier_times_again_and_takes_the_first_as_the_reference():
+    """A shard that took a later reference than its peers starts its assembler again and
+    is given the history from the agreed time: that time is the reference, whoever of the
+    once-live sources reported in it."""
+    asm = SnapshotAssembler(window_steps=0, min_observed=1)
+    asm.set_live({"observer/a", "observer/b"})
+    asm.add(batch("a", 1.0, [2, 3]))
+    [late] = asm.add(batch("b", 1.0, [4]))
+    assert late.reference and late.generation == 0
+    with rejected("late"):
+        asm.add(batch("a", 0.5, [1, 2, 3]))
+    asm.restart()
+    assert asm.released_t is None and asm.tracked_ids is None and asm.open_times == []
+    asm.add(batch("a", 0.5, [1, 2, 3]))
+    [ref] = asm.flush(through=0.5)
+    assert ref.reference and ref.t == 0.5 and ref.generation == 1 and ref.index == 0
+    assert ref.ids.tolist() == [1, 2, 3]
+    asm.set_live({"observer/a", "observer/b"})  # the service applies the live set again
+    assert asm.add(batch("a", 1.0, [2, 3])) == []
+    [again] = asm.add(batch("b", 1.0, [4]))
+    assert not again.reference and again.index == 1 and again.n_observed == 2
+    assert asm.counts["accepted"] == 5 and asm.counts["late"] == 1
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [

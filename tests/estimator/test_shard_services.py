@@ -160,47 +160,223 @@ def test_an_update_that_fails_half_way_is_asked_again_and_equals_the_single_fuse
         assert np.array_equal(mine.labels, theirs.labels)
 
 
-def test_shards_that_took_different_references_are_asked_for_a_later_common_one():
-    """Shard 1 missed the first snapshot and took the second as its reference: the
-    reducer asks every shard for a reference after all they hold; each service resets its
-    tracking (here: the test makes the next snapshot a reference), references earlier than
-    asked are refused again, and the sets then equal a single fuser's from that reference."""
-    stream = snapshots(steps=8)
-    as_reference = [
-        Snapshot(
-            s.t, s.ids, np.nan_to_num(s.positions, nan=0.5), s.ids.size, {}, True, 0, 2, "window"
-        )
-        for s in stream
-    ]
-    hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, 2) for i in range(2)]
-    resets = [0, 0]
-    for i, host in enumerate(hosts):
-        host.on_retrack = lambda i=i: resets.__setitem__(i, resets[i] + 1)
+def as_reference(snapshot: Snapshot) -> Snapshot:
+    """The reference a service takes at ``snapshot``'s time: its observed particles."""
+    seen = ~np.isnan(snapshot.positions[:, 0])
+    return Snapshot(snapshot.t, snapshot.ids[seen], snapshot.positions[seen], int(seen.sum()),
+                    {}, True, 0, 2, "window")  # fmt: skip
+
+
+def tracked(snapshot: Snapshot, reference: Snapshot, index: int) -> Snapshot:
+    """``snapshot`` as a service tracking ``reference``'s particles assembles it."""
+    rows = np.searchsorted(snapshot.ids, reference.ids)
+    positions = snapshot.positions[rows]
+    seen = int((~np.isnan(positions[:, 0])).sum())
+    return Snapshot(snapshot.t, reference.ids, positions, seen, {}, False, index, 2, "window")
+
+
+class Service:
+    """What a shard's fusion service does when its host asks (FusionService.retrack_from,
+    catch_up), over a list of snapshots standing for the sensors' history: later, when
+    ``run`` is called, as the service's assembler thread would."""
+
+    def __init__(self, host: ShardHost, history: list[Snapshot]):
+        self.host, self.history = host, history
+        self.asked: list[float] = []
+        self.catch_ups = 0
+        self.catch_up_gives: list[Snapshot] = []
+        self._todo: list = []
+        host.on_retrack, host.on_catch_up = self.retrack_from, self.catch_up
+
+    def retrack_from(self, t, failed) -> None:
+        self.asked.append(t)
+        self._todo.append(lambda: self._retrack(t, failed))
+
+    def catch_up(self) -> None:
+        self.catch_ups += 1
+        self._todo.append(lambda: [self.host.offer(s) for s in self.catch_up_gives])
+
+    def _retrack(self, t, failed) -> None:
+        at = [i for i, s in enumerate(self.history) if s.t == t]
+        if not at:
+            failed(f"the sensors' history holds nothing at t={t:g}")
+            return
+        reference = as_reference(self.history[at[0]])
+        self.host.offer(reference)
+        for i, s in enumerate(self.history[at[0] + 1 :]):
+            self.host.offer(tracked(s, reference, i + 1))
+
+    def run(self) -> None:
+        todo, self._todo = self._todo, []
+        for task in todo:
+            task()
+
+
+def shards_and_reducer(n_shards: int = 2, **loop):
+    hosts = [ShardHost(OnlineCoherentSets(**PARAMS), i, n_shards) for i in range(n_shards)]
     remotes = [RemoteShard(i, through_bytes(h, {"bytes": 0}), 3) for i, h in enumerate(hosts)]
-    loop = ReducerLoop(OnlineCoherentSets(**PARAMS), remotes)
-    hosts[0].offer(stream[0])
-    hosts[1].offer(as_reference[1])
-    for host in hosts:
-        host.offer(stream[2])
-    assert loop.poll() is None and "disagree" in loop.waiting
-    assert resets == [1, 1] and loop.counts["retracks"] == 1
-    assert loop.poll() is None and loop.counts["retracks"] == 1  # asked once
-    hosts[0].offer(as_reference[2])  # too early (not after t=1.0): refused, reset again
-    assert resets == [2, 1]
-    for host in hosts:
-        host.offer(as_reference[3])
-    got = []
-    for snapshot in stream[4:]:
-        for host in hosts:
-            host.offer(snapshot)
-        got.extend(iter(loop.poll, None))
-    assert loop.counts["references"] == 1
+    return hosts, ReducerLoop(OnlineCoherentSets(**PARAMS), remotes, **loop)
+
+
+def single_fuser(stream: list[Snapshot]) -> list:
     single = Fuser(OnlineCoherentSets(**PARAMS))
-    expected = [single.fuse(s) for s in [as_reference[3], *stream[4:]]][1:]
+    return [single.fuse(s) for s in stream][1:]
+
+
+def assert_equal_sets(got: list, expected: list) -> None:
     assert [s.t for s in got] == [s.t for s in expected]
     for mine, theirs in zip(got, expected, strict=True):
+        assert np.array_equal(mine.ids, theirs.ids)
         assert np.abs(mine.eigenvalues - theirs.eigenvalues).max() < 1e-9
         assert np.array_equal(mine.labels, theirs.labels)
+        assert (mine.step, mine.n_observed) == (theirs.step, theirs.n_observed)
+
+
+def test_a_shard_that_missed_the_first_snapshot_tracks_again_from_the_agreed_one():
+    """Shard 1 missed the world's first snapshot and took the second as its reference
+    (other particles: those seen then). The reducer agrees on the earliest reference any
+    shard took, asks shard 1 alone to assemble the history again from it, and the sets
+    are the single fuser's that got every snapshot, from the first on. (Before, every
+    shard was asked for a later common reference: the sets were not the single fuser's.)"""
+    stream = snapshots(steps=7)
+    hosts, loop = shards_and_reducer()
+    services = [Service(host, stream) for host in hosts]
+    late = as_reference(stream[1])
+    hosts[0].offer(stream[0])
+    hosts[1].offer(late)
+    for s in stream[1:3]:
+        hosts[0].offer(s)
+    hosts[1].offer(tracked(stream[2], late, 1))
+    assert loop.poll() is None and "disagree" in loop.waiting
+    assert services[0].asked == [] and services[1].asked == [0.0]
+    assert loop.poll() is None and services[1].asked == [0.0]  # retracking: asked once
+    services[1].history = stream[:3]  # what the sensors' history holds by now
+    services[1].run()
+    got = []
+    for s in stream[3:]:
+        for host in hosts:
+            host.offer(s)
+        got.extend(iter(loop.poll, None))
+    assert loop.counts["references"] == 1 and loop.counts["retracks"] == 1
+    assert_equal_sets(got, single_fuser(stream))
+    assert loop.reference_t == 0.0
+
+
+def test_when_the_history_no_longer_holds_the_earliest_reference_the_latest_is_agreed():
+    stream = snapshots(steps=7)
+    hosts, loop = shards_and_reducer()
+    services = [Service(host, stream) for host in hosts]
+    services[1].history = stream[1:]  # evicted the first
+    late = as_reference(stream[1])
+    hosts[0].offer(stream[0])
+    hosts[1].offer(late)
+    assert loop.poll() is None and services[1].asked == [0.0]
+    services[1].run()  # refused: holds nothing at t=0
+    assert "cannot track again" in hosts[1].answer(
+        ShardCall(op="status", t=0.0, reference_t=0.0, n_sets=3)
+    ).detail
+    assert loop.poll() is None and services[0].asked == [0.5]
+    services[0].history = stream[:2]  # what the sensors' history holds by now
+    services[0].run()  # shard 0 comes over to shard 1's reference
+    got = []
+    for s in stream[2:]:
+        for host in hosts:
+            host.offer(tracked(s, late, 0))
+        got.extend(iter(loop.poll, None))
+    assert loop.counts["retracks"] == 2 and loop.counts["retracks_failed"] == 1
+    expected = single_fuser([late, *(tracked(s, late, 0) for s in stream[2:])])
+    assert_equal_sets(got, expected)
+
+
+def test_shards_at_one_time_with_other_particles_all_track_again_from_the_history():
+    """Both references are at t=0 but shard 1's lacks particles (taken although a source
+    was missing): times agree, digests do not, and both assemble t=0 from the history."""
+    stream = snapshots(steps=5)
+    hosts, loop = shards_and_reducer()
+    services = [Service(host, stream) for host in hosts]
+    partial = stream[0].positions.copy()
+    partial[::7] = np.nan
+    hosts[0].offer(stream[0])
+    hosts[1].offer(as_reference(Snapshot(0.0, stream[0].ids, partial, 0, {}, True, 0, 1, "w")))
+    assert loop.poll() is None and services[0].asked == [0.0] == services[1].asked
+    for service in services:
+        service.run()
+    assert loop.poll() is None and loop.reference_t == 0.0  # agreed: the reducer starts
+    got = list(iter(loop.poll, None))
+    assert_equal_sets(got, single_fuser(stream))
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.mark.parametrize("caught_up", [True, False], ids=["caught-up", "skipped"])
+def test_a_time_one_shard_never_gets_is_fetched_or_skipped_for_all_never_waited_forever(
+    caught_up,
+):
+    """t=1.0 reaches shard 0 but not shard 1, and nothing later comes (the world's last
+    batch, lost on the way): the reducer asks shard 1 to catch up after ``catch_up_after``
+    s without its progress, and skips t=1.0 for every shard after ``skip_after`` s
+    (counted). Before, it waited for shard 1 forever."""
+    stream = snapshots(steps=5)
+    clock = Clock()
+    hosts, loop = shards_and_reducer(catch_up_after=5.0, skip_after=30.0, monotonic=clock)
+    services = [Service(host, stream) for host in hosts]
+    got = []
+    for s in stream[:2]:
+        for host in hosts:
+            host.offer(s)
+        got.extend(iter(loop.poll, None))
+    hosts[0].offer(stream[2])
+    assert loop.poll() is None and "not on shards [1]" in loop.waiting
+    clock.now = 4.9
+    assert loop.poll() is None and services[1].catch_ups == 0
+    clock.now = 5.0
+    assert loop.poll() is None and services[1].catch_ups == 1
+    if caught_up:
+        services[1].catch_up_gives = [stream[2]]
+    services[1].run()
+    clock.now = 29.9
+    got.extend(iter(loop.poll, None))
+    if caught_up:
+        assert [s.t for s in got] == [0.5, 1.0] and loop.counts["skipped"] == 0
+        assert_equal_sets(got, single_fuser(stream[:3]))
+        return
+    assert [s.t for s in got] == [0.5] and loop.counts["skipped"] == 0
+    clock.now = 30.0
+    assert loop.poll() is None
+    assert loop.counts["skipped"] == 1 == loop.counts["skipped_stalled"]
+    assert services[1].catch_ups == 1  # asked once
+    for host in hosts:
+        host.offer(stream[3])
+    got.extend(iter(loop.poll, None))
+    assert_equal_sets(got, single_fuser([*stream[:2], stream[3]]))
+
+
+def test_a_lagging_shard_that_makes_progress_is_waited_for():
+    """A shard that lacks a time but is handed snapshots meanwhile (a restarted shard
+    replaying its history) is not asked to catch up, nor skipped: the stall counts from
+    its last progress."""
+    stream = snapshots(steps=4)
+    clock = Clock()
+    hosts, loop = shards_and_reducer(catch_up_after=5.0, skip_after=6.0, monotonic=clock)
+    services = [Service(host, stream) for host in hosts]
+    for host in hosts:
+        host.offer(stream[0])
+    assert loop.poll() is None
+    hosts[0].offer(stream[1])
+    assert loop.poll() is None
+    for step in range(1, 4):
+        clock.now = 4.0 * step
+        hosts[1].offered += 1  # progress (what it was handed is not asked for yet)
+        assert loop.poll() is None
+    assert services[1].catch_ups == 0 and loop.counts["skipped"] == 0
+    hosts[1].offer(stream[1])
+    assert [s.t for s in iter(loop.poll, None)] == [0.5]
 
 
 def test_a_snapshot_one_shard_never_had_is_skipped():
