@@ -272,9 +272,10 @@ def test_when_the_history_no_longer_holds_the_earliest_reference_the_latest_is_a
     hosts[1].offer(late)
     assert loop.poll() is None and services[1].asked == [0.0]
     services[1].run()  # refused: holds nothing at t=0
-    assert "cannot track again" in hosts[1].answer(
-        ShardCall(op="status", t=0.0, reference_t=0.0, n_sets=3)
-    ).detail
+    assert (
+        "cannot track again"
+        in hosts[1].answer(ShardCall(op="status", t=0.0, reference_t=0.0, n_sets=3)).detail
+    )
     assert loop.poll() is None and services[0].asked == [0.5]
     services[0].history = stream[:2]  # what the sensors' history holds by now
     services[0].run()  # shard 0 comes over to shard 1's reference

@@ -5,6 +5,11 @@ Real processes over loopback behind one router: the world, two overlapping obser
 (noisy, missing some particles), one single fusion and the sharded one (all in double
 precision). Both publish on fleet/fusion/sets; the reducer's sets are those without
 positions (it never sees them). Waits are on output lines and received sets.
+
+In the second case shard 1 starts only once the world runs: it misses the first batches,
+takes a later reference than its peer, and is asked by the reducer to assemble the
+sensors' history again from the agreed one (shard 0's, the single fuser's): the sets are
+still the single fuser's from its first update on.
 """
 
 from __future__ import annotations
@@ -32,8 +37,9 @@ def both_at(t: float):
     return lambda by_t: {s.positions is None for s in by_t.get(t, ())} == {True, False}
 
 
+@pytest.mark.parametrize("late", [False, True], ids=["together", "shard-1-late"])
 def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
-    router, start_process, open_client, tmp_path
+    router, start_process, open_client, tmp_path, late
 ):
     connect = ("-e", router.endpoint, "--no-shm")
     recorder = SetsRecorder()
@@ -48,8 +54,9 @@ def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
     fusions = {
         "single": fusion("single"),
         "shard0": fusion("shard0", "--shard", "0/2"),
-        "shard1": fusion("shard1", "--shard", "1/2"),
     }
+    if not late:
+        fusions["shard1"] = fusion("shard1", "--shard", "1/2")
     reducer = fusion("reducer", "--reduce", "2")
     sensors = {
         "o1": ("--fov", "0", "1.2", "0", "1", "--noise", "0.01", "--miss", "0.05"),
@@ -69,9 +76,15 @@ def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
     reducer.wait_for_line("fusion ready", TIMEOUT)
     world = start_process(
         swarm_command("world", *connect, "--flow", "double_gyre", "--particles", "300",
-                      "--dt", str(DT), "--rate", str(RATE), "--steps", str(STEPS)),
+                      "--dt", str(DT), "--rate", str(RATE / 2 if late else RATE),
+                      "--steps", str(STEPS)),
         ready="world ready", timeout=TIMEOUT, name="world",
     )  # fmt: skip
+    if late:
+        fusions["single"].wait_for_line(r"reference at t=", TIMEOUT)
+        fusions["shard1"] = fusion("shard1", "--shard", "1/2")
+        # (Its first reference is a later one: the world runs on while it starts.)
+        fusions["shard1"].wait_for_line(r"reference at t=", TIMEOUT)
     world.wait_for_line("world done", TIMEOUT)
     recorder.wait(both_at(LAST_T), "both fusions' sets of the last world time", 2 * TIMEOUT)
 
@@ -79,10 +92,16 @@ def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
     for process in (*fusions.values(), *observers.values(), world):
         assert process.stop(signal.SIGINT, TIMEOUT) == 0, process.output
     stats = json.loads((tmp_path / "reducer.json").read_text())
+    late_stats = json.loads((tmp_path / "shard1.json").read_text())
 
     by_t = recorder.snapshot()
     both = sorted(t for t in by_t if both_at(t)(by_t))
     assert len(both) >= STEPS // 2, (len(both), stats)
+    # Both started from the same reference: the sharded fusion's first sets are the single's.
+    first = min(t for t in by_t if any(s.positions is not None for s in by_t[t]))
+    assert both[0] == first, (both[0], first)
+    assert stats["retracks"] == (1 if late else 0), stats
+    assert late_stats["retracks"]["done"] == (1 if late else 0), late_stats["retracks"]
     worst = 0.0
     for t in both:
         single = next(s for s in by_t[t] if s.positions is not None)
@@ -94,6 +113,7 @@ def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
     assert worst < 1e-9
     assert stats["shard_errors"] == 0 and stats["answers_refused"] == 0, stats
     print(
-        f"sharded fusion: {len(both)} world times compared, rho^2 within {worst:.2e}, "
+        f"sharded fusion ({'shard 1 late' if late else 'together'}): {len(both)} world "
+        f"times compared, rho^2 within {worst:.2e}, "
         f"ARI 1.0; {stats['bytes_per_update']} bytes per update between reducer and shards"
     )

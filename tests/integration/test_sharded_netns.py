@@ -8,9 +8,13 @@ linked to router h and one shard (`swarm fusion --shard I/4`). Every world time 
 fusions publish, the comparer prints how far apart their eigenvalues and labels are; the
 test asserts rho^2 within 1e-9 and ARI 1.0 for every time, and measures the bytes that
 crossed the links per update (the veths' counters: the observations each shard receives
-and the reducer's calls) beside the reducer's own count of its calls' bytes. Shard 2 is
-killed (SIGKILL) mid-run and started again: it resumes from its saved reference, and the
-reducer publishes every world time the single fuser does.
+and the reducer's calls) beside the reducer's own count of its calls' bytes. Shard 3
+starts only once the world has published its first batch: it takes a later reference than
+the others and is asked by the reducer to assemble the sensors' history again from the
+agreed one. Shard 2 is killed (SIGKILL) mid-run and started again: it resumes from its
+saved reference, and the reducer publishes every world time the single fuser does (an
+update is lost if the single fuser published a world time that the reducer did not:
+skipped, or never fused).
 
 SHARD_NETNS_PARTICLES sets the particle count (default 20,000, a few minutes on a loaded
 2-core machine; docs/sharding.md gives a run at 200,000). Needs root and ``ip netns``.
@@ -39,7 +43,6 @@ STEPS = int(os.environ.get("SHARD_NETNS_STEPS", "8"))
 STEP_S = float(os.environ.get("SHARD_NETNS_STEP_S", "4"))  # wall seconds per world step
 SHARDS = 4
 STARTUP = 90.0
-SUBSCRIPTIONS_SETTLE_S = 3.0
 ESTIMATOR = ("--precision", "double", "--n-features", "100", "--seed", "0", "--window", "20")
 TESTS = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -91,7 +94,8 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
         ready="observer o1 ready", timeout=STARTUP, name="observer",
     )  # fmt: skip
     single = fusion("h", "single")
-    shards = {s: shard(i, f"shard{i}") for i, s in enumerate(spokes)}
+    early = spokes[:-1]  # the last shard starts once the world runs
+    shards = {s: shard(i, f"shard{i}") for i, s in enumerate(early)}
     reducer = fusion("h", "reducer", "--reduce", str(SHARDS))
     comparer = start_process(
         hosts.argv("h", sys.executable, "-m", "support.compare_sets", str(PORT)),
@@ -101,10 +105,9 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
         process.wait_for_lines(["fusion ready", "observer o1 joined"], STARTUP)
     reducer.wait_for_line("fusion ready", STARTUP)
     comparer.wait_for_line("comparing", STARTUP)
-    # A shard's subscriptions cross its router and the hub's; "ready" does not say they
-    # have arrived, and a shard that misses the world's first batch takes a later reference
-    # than the single fuser (the fresh clone's CI run: 19,582 against 19,596 particles).
-    time.sleep(SUBSCRIPTIONS_SETTLE_S)
+    # No wait for the shards' subscriptions to reach the hub: a shard that misses the
+    # world's first batch is brought back to the reference agreed on (the earliest one a
+    # shard took). The comparison with the single fuser needs one early shard to get it.
     before = {s: link_bytes(hosts, s) for s in spokes}
     started = time.monotonic()
     world = start_process(
@@ -113,6 +116,10 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
                                        "--steps", str(STEPS))),
         ready="world ready", timeout=STARTUP, name="world",
     )  # fmt: skip
+    single.wait_for_line(r"reference at t=", STEPS * STEP_S + STARTUP)
+    late = spokes[-1]
+    shards[late] = shard(SHARDS - 1, f"shard{SHARDS - 1}")
+    shards[late].wait_for_line(r"asked to track again from t=0 ", STEPS * STEP_S + STARTUP)
     # Shard 2 is killed once two updates are out, and started again once the single fuser
     # has fused on without it: it resumes from its saved reference, the sensors' history
     # gives back what it missed, the reducer restores it, and no update is lost.
@@ -128,7 +135,9 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     world.wait_for_line("world done", 3 * STEPS * STEP_S + STARTUP)
     # The reducer fuses the last world time (after catching up on what the restarted shard
     # missed); the single fuser's count is read from its --out at exit.
-    reducer.wait_for_line(rf"published sets t={STEPS * 0.5:g} ", 3 * STEPS * STEP_S + STARTUP)
+    # (or skips it, if some shard never gets it: the reducer does not wait forever)
+    reducer.wait_for_line(rf"(published sets|snapshot) t={STEPS * 0.5:g} ",
+                          3 * STEPS * STEP_S + STARTUP)  # fmt: skip
     elapsed = time.monotonic() - started
     time.sleep(2.0)  # the last sets' way to the comparer (lost ones are not waited for)
     crossed = {s: link_bytes(hosts, s) - before[s] for s in spokes}
@@ -151,6 +160,9 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     assert all(c["same_step"] == "True" for c in compared), compared
     assert stats["answers_refused"] == 0 and stats["skipped"] == 0, stats
     assert stats["restores"] == 1, stats
+    assert stats["retracks"] == 1 and stats["retracks_failed"] == 0, stats  # the late shard
+    late_stats = json.loads((tmp_path / f"shard{SHARDS - 1}.json").read_text())
+    assert late_stats["retracks"]["done"] == 1, late_stats["retracks"]
     # No update lost: the reducer published as many updates as the single fuser, one per
     # world time in order (its log: steps 2, 3, ... at t = 0.5, 1.0, ...).
     assert updates == single_stats["updates_published"], (stats, single_stats)
@@ -171,6 +183,9 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
             (stats["poll_bytes_sent"] + stats["poll_bytes_received"]) / updates
         ),
         "restores": stats["restores"],
+        "retracks": stats["retracks"],
+        "catch_ups": stats["catch_ups"],
+        "skipped": stats["skipped"],
         "shard_errors": stats["shard_errors"],
         "single_update_ms": single_stats["update_ms"],
         "wall_s": round(elapsed, 1),
