@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -117,3 +118,68 @@ def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
         f"times compared, rho^2 within {worst:.2e}, "
         f"ARI 1.0; {stats['bytes_per_update']} bytes per update between reducer and shards"
     )
+
+
+def test_a_last_world_time_lost_on_the_way_to_one_shard_is_fetched_not_waited_for(
+    router, start_process, open_client, tmp_path
+):
+    """Shard 1 hangs (SIGSTOP) before the world's last batch, long enough for the router to
+    drop its session (a 2 s lease), so that batch never reaches it and no later message
+    reveals the gap. The reducer, finding t = 0.4 on shard 0 only and shard 1 making no
+    progress, asks shard 1 to catch up; it fetches the batch from the observer's history,
+    and the reducer publishes every world time the single fuser does. (Before, the reducer
+    waited for shard 1 forever.)"""
+    connect = ("-e", router.endpoint, "--no-shm")
+    steps, last = 4, 0.4
+    recorder = SetsRecorder()
+    open_client(router.endpoint).declare_subscriber(keys.FUSION_SETS_KEY, recorder.on_sample)
+
+    def fusion(name: str, *args: str):
+        out = tmp_path / f"{name}.json"
+        argv = swarm_command("fusion", *connect, "--id", "sharded" if args else name,
+                             *ESTIMATOR, "--out", str(out), *args)  # fmt: skip
+        return start_process(argv, name=name)
+
+    fusions = {
+        "single": fusion("single"),
+        "shard0": fusion("shard0", "--shard", "0/2"),
+        "shard1": fusion("shard1", "--shard", "1/2", "--cfg", "transport/link/tx/lease:2000"),
+    }
+    reducer = fusion("reducer", "--reduce", "2", "--catch-up-after", "2")
+    observer = start_process(
+        swarm_command("observer", *connect, "--id", "o1", "--fov", "0", "2", "0", "1",
+                      "--miss", "0.05"),
+        ready="observer o1 ready", timeout=TIMEOUT, name="o1",
+    )  # fmt: skip
+    for process in fusions.values():
+        process.wait_for_lines(["fusion ready", "observer o1 joined"], TIMEOUT)
+    reducer.wait_for_line("fusion ready", TIMEOUT)
+    world = start_process(
+        swarm_command("world", *connect, "--flow", "double_gyre", "--particles", "300",
+                      "--dt", str(DT), "--rate", "0.2", "--steps", str(steps)),
+        ready="world ready", timeout=TIMEOUT, name="world",
+    )  # fmt: skip
+    reducer.wait_for_line(rf"published sets t={last - DT:g} ", 4 * TIMEOUT)
+    fusions["shard1"].send_signal(signal.SIGSTOP)  # the last batch comes 5 s after the one before
+    world.wait_for_line("world done", 4 * TIMEOUT)
+    time.sleep(1.0)  # the last batch's way to the single fuser and shard 0
+    fusions["shard1"].send_signal(signal.SIGCONT)
+    reducer.wait_for_line(rf"published sets t={last:g} ", 4 * TIMEOUT)
+    recorder.wait(both_at(last), "both fusions' sets of the last world time", 2 * TIMEOUT)
+
+    assert reducer.stop(signal.SIGINT, TIMEOUT) == 0, reducer.output
+    for process in (*fusions.values(), observer, world):
+        assert process.stop(signal.SIGINT, TIMEOUT) == 0, process.output
+    stats = json.loads((tmp_path / "reducer.json").read_text())
+    single = json.loads((tmp_path / "single.json").read_text())
+    lagging = json.loads((tmp_path / "shard1.json").read_text())
+    assert stats["catch_ups"] >= 1 and lagging["retracks"]["catch_ups"] >= 1, stats
+    assert stats["skipped"] == 0 and stats["updates_published"] == single["updates_published"]
+    by_t = recorder.snapshot()
+    for t in sorted(t for t in by_t if both_at(t)(by_t)):
+        one = next(s for s in by_t[t] if s.positions is not None)
+        sharded = next(s for s in by_t[t] if s.positions is None)
+        assert np.abs(one.eigenvalues - sharded.eigenvalues).max() < 1e-9, t
+        assert adjusted_rand_score(one.labels, sharded.labels) == 1.0, t
+    print(f"lost last batch: caught up ({stats['catch_ups']} catch-up asked), "
+          f"{stats['updates_published']} updates as the single fuser")  # fmt: skip
