@@ -26,9 +26,12 @@ TIMEOUT = 3 * DEFAULT_TIMEOUT
 DT, RATE, STEPS = 0.1, 10.0, 60  # 6 s of world time 0..6
 FOV1 = (0.3, 0.8, 0.3, 0.6)  # 0.5 x 0.3 each: together 15% of the domain
 FOV2 = (0.5, 1.0, 0.35, 0.65)  # 50% of FOV1 shared
-# From t = 3, with claims: o2 sees less than half of o1's view at 90% of the times, and
-# under 30% of it on average (with the claims ignored: 98%). Repeated runs give one of two
-# outcomes, by timing: 6-8% on average (most runs) or 19%, peaking at 31%.
+# The first policy (--policy first), from t = 3, with claims: o2 sees less than half of o1's
+# view at 90% of the times, and under 30% of it on average (with the claims ignored: 98%).
+# Repeated runs give one of two outcomes, by timing: 6-8% on average (most runs) or 19%,
+# peaking at 31%. The learned policy (the default) is run too, and every check but the
+# shared view holds for it; its shared view is printed, not asserted: in 5 runs it was 4%
+# to 88% on average (docs/coverage.md, "Live observers").
 SHARED_BELOW, MOST, MEAN_BELOW = 0.5, 0.9, 0.3
 
 
@@ -72,9 +75,13 @@ def shared(a, b) -> float:
     return w * h / ((a[1] - a[0]) * (a[3] - a[2]))
 
 
-@pytest.mark.parametrize("ignore_claims", [False, True], ids=["claims", "claims-ignored"])
+@pytest.mark.parametrize(
+    "policy, ignore_claims",
+    [("first", False), ("first", True), ("learned", False)],
+    ids=["claims", "claims-ignored", "learned-policy-claims"],
+)
 def test_two_adaptive_observers_keep_apart_and_are_fused(
-    router, open_client, start_process, tmp_path, ignore_claims
+    router, open_client, start_process, tmp_path, policy, ignore_claims
 ):
     zenoh_flags = ("-e", router.endpoint, "--no-shm")
     # --claim-timeout 0: a claim counts for no time at all, as if none were sent
@@ -94,7 +101,8 @@ def test_two_adaptive_observers_keep_apart_and_are_fused(
         oid: start_process(
             swarm_command(
                 "observer", "--id", oid, "--fov", *map(str, fov), "--flow", "double_gyre",
-                "--adaptive", "--max-speed", "0.5", "--seed", "3", *timeout, *zenoh_flags,
+                "--adaptive", "--policy", policy, "--max-speed", "0.5", "--seed", "3",
+                *timeout, *zenoh_flags,
             ),
             name=oid,
         )
@@ -160,14 +168,14 @@ def test_two_adaptive_observers_keep_apart_and_are_fused(
         ]
     )
     below = int((share < SHARED_BELOW).sum())
-    arm = "claims ignored" if ignore_claims else "claims"
+    arm = f"{policy} policy, " + ("claims ignored" if ignore_claims else "claims")
     print(
         f"\n{arm}: from t = 3, o2 sees {share.mean():.0%} of o1's view on average; "
         f"below {SHARED_BELOW:.0%} at {below} of {len(share)} times"
     )  # docs/coverage.md quotes this line (pytest -s)
     if ignore_claims:  # the control: the test can tell claims that work from none
         assert share.mean() > 0.5, share.round(2)
-    else:
+    elif policy == "first":
         assert np.mean(share < SHARED_BELOW) >= MOST, share.round(2)
         assert share.mean() < MEAN_BELOW, share.round(2)
     first = inbox.batches["o1"][times[0]].field_of_view

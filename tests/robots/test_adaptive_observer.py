@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -13,10 +14,12 @@ import pytest
 
 from robots import coverage
 from robots.adaptive_observer import (
+    FIRST_NEEDS,
     AdaptiveLink,
     AdaptivePilot,
     AdaptiveSettings,
     Heard,
+    LearnedExpectation,
     ParticleMemory,
     default_grid,
     goal_proximity,
@@ -32,7 +35,8 @@ from swarm.wire.schemas import ObserverClaim, SchemaError
 
 BOX = ((0.0, 2.0), (0.0, 1.0))  # the double gyre's domain
 SIZE = (0.5, 0.3)
-LIMITS = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi)
+LIMITS = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi)  # the learned policy
+FIRST = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi, flies="first", weights=FIRST_NEEDS)
 
 
 def claim(**overrides) -> ObserverClaim:
@@ -180,6 +184,142 @@ def test_memory_keeps_the_latest_sighting_and_the_first_position():
 
 
 # --------------------------------------------------------------------------------------
+# What the learned policy learns: the field from its batches and the fleet's sets, the
+# catch rate in its own view.
+
+V = np.array([0.5, 0.0])  # a uniform flow along +x, domain units per time unit
+STEP = 0.1
+GRID_40 = coverage.Grid(BOX, 40, 20)
+WHOLE = ((1.0, 0.5), coverage.Motion(2.0, 1.0, 0.5, math.pi))  # a view of the whole domain
+LEFT = ((0.5, 0.5), coverage.Motion(1.0, 1.0, 0.5, math.pi))  # of its left half
+
+
+def drifting(n: int, seed: int) -> np.ndarray:
+    """(n, 2) particles in x 0.1..1.2 (they stay in the domain for 1.5 time units of V)."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(0.1, 1.2, n), rng.uniform(0.05, 0.95, n)])
+
+
+def in_view(x: np.ndarray, view) -> np.ndarray:
+    return coverage.inside(x, view[0], view[1])
+
+
+def test_the_field_is_learned_from_its_batches_and_carries_the_unseen():
+    # Tracers all over the domain teach it the field while it sees everything; then it sees
+    # only the left half, and the particles that drift out of it are carried.
+    rng = np.random.default_rng(31)
+    tracers = np.column_stack([rng.uniform(0.0, 1.8, 6000), rng.uniform(0.0, 1.0, 6000)])
+    x0 = np.vstack([tracers, drifting(300, 36)])
+    ids, probes = np.arange(len(x0)), np.arange(6000, len(x0))
+    learned = LearnedExpectation(GRID_40, memory=2.0, horizon=20.0)
+    for k in range(11):
+        t, x = k * STEP, x0 + V * k * STEP
+        view = WHOLE if k < 4 else LEFT
+        seen = in_view(x, view)
+        learned.own(ids[seen], x[seen], t, *view)
+        if k == 3:  # the midpoints of the last step: every one's cell has samples
+            midpoints = x0[probes] + V * 0.25
+            np.testing.assert_allclose(learned.field.velocity(midpoints), np.tile(V, (300, 1)))
+    where, trust = learned.expectation(probes)
+    assert (~in_view(x0[probes] + V * 1.0, LEFT)).sum() > 100  # carried, not seen
+    np.testing.assert_allclose(where, x0[probes] + V * 1.0, atol=1e-9)
+    assert learned.step == pytest.approx(STEP)
+    np.testing.assert_allclose(trust, 1.0)  # every expectation in its view came true
+    never = learned.expectation(np.array([99999]))
+    assert np.isnan(never[0]).all() and never[1][0] == 0.0  # unknown: may be anywhere
+
+
+def test_the_fleets_fused_positions_teach_the_field_and_are_carried_to_the_last_batch():
+    x0, ids = drifting(400, 32), np.arange(400)
+    alone = LearnedExpectation(GRID_40, memory=2.0, horizon=20.0)
+    fleet = LearnedExpectation(GRID_40, memory=2.0, horizon=20.0)
+    for k in range(6):  # its own view: the left half; the fleet's sets: every particle
+        x = x0 + V * k * STEP
+        seen = in_view(x, LEFT)
+        for learned in (alone, fleet):
+            learned.own(ids[seen], x[seen], k * STEP, *LEFT)
+        fleet.fleet(ids, x, k * STEP)
+    right = x0[x0[:, 0] + V[0] * 0.45 > 1.05] + V * 0.45  # the last step's midpoints there
+    assert len(right) > 50
+    np.testing.assert_allclose(fleet.field.velocity(right), np.tile(V, (len(right), 1)))
+    assert not alone.field.velocity(right).any()  # it never saw there
+    # A fused position older than its last batch (t = 0.5) is carried to it.
+    late = np.array([[0.2, 0.5]])
+    fleet.fleet(np.array([500]), late, 0.3)
+    np.testing.assert_allclose(fleet.expectation(np.array([500]))[0], late + V * 0.2)
+    # Its own sighting is not news again when the fusion sends it back.
+    before = fleet.tracks.known_at.copy()
+    fleet.fleet(ids, x0 + V * 0.5, 0.5)
+    np.testing.assert_array_equal(fleet.tracks.known_at, before)
+
+
+def test_the_catch_rate_is_the_share_of_the_expected_it_saw():
+    # It misses a particle in its view with probability 0.3 (a sensor that misses): of the
+    # particles expected in its view, about 70% are seen, at every age.
+    x0, ids = drifting(600, 33), np.arange(600)
+    rng = np.random.default_rng(34)
+    learned = LearnedExpectation(GRID_40, memory=2.0, horizon=20.0)
+    for k in range(15):
+        x = x0 + V * k * STEP
+        seen = in_view(x, WHOLE) & (rng.random(600) >= 0.3)
+        learned.own(ids[seen], x[seen], k * STEP, *WHOLE)
+    rates = learned.catch.rate(np.array([0.1, 0.2, 0.3]))
+    np.testing.assert_allclose(rates, 0.7, atol=0.05)
+    _, trust = learned.expectation(ids[~seen])  # not seen at the last batch
+    np.testing.assert_allclose(trust, 0.7, atol=0.1)  # older ages: bins of 20-40 samples
+
+
+def learned_pilot(adaptive: AdaptiveSettings) -> AdaptivePilot:
+    """A pilot whose sets track a blob at (0.3, 0.5) drifting along V with tracers over the
+    domain: it sees everything up to t = 0.2, then only the top strip (y >= 0.6: tracers,
+    never the blob) up to t = 1. The blob was last seen at x = 0.4 and is at 0.8 now."""
+    rng = np.random.default_rng(35)
+    tracers = np.column_stack([rng.uniform(0.0, 1.4, 800), rng.uniform(0.0, 1.0, 800)])
+    blob = np.array([0.3, 0.5]) + rng.uniform(-0.05, 0.05, (50, 2))
+    x0, ids = np.vstack([tracers, blob]), np.arange(850)
+    pilot = AdaptivePilot("o1", SIZE, BOX, adaptive, Clock())
+    strip = ((1.0, 0.8), coverage.Motion(2.0, 0.4, 0.5, math.pi))
+    for k in range(11):
+        t, x = k * STEP, x0 + V * k * STEP
+        view = WHOLE if k <= 2 else strip
+        seen = in_view(x, view) & ((ids < 800) | (k <= 2))
+        pilot.memory.saw(ids[seen], x[seen], t)
+        pilot.learned.own(ids[seen], x[seen], t, *view)
+    pilot.take_sets(sets_of(ids[800:], np.full((50, 2), np.nan), t=1.0))
+    return pilot
+
+
+def plateau_x(scores: np.ndarray, grid: coverage.Grid) -> float:
+    """The mean x of the candidate centres within 1% of the best score."""
+    best = scores >= 0.99 * scores.max()
+    return float(grid.centres()[best][:, 0].mean())
+
+
+def test_the_learned_need_is_where_the_field_carried_the_unseen_the_first_where_last_seen():
+    learned = learned_pilot(LIMITS)
+    first = learned_pilot(replace(FIRST, weights=LIMITS.weights))  # staleness only, too
+    assert plateau_x(learned.need(1.0), learned.grid) == pytest.approx(0.8, abs=0.1)
+    assert plateau_x(first.need(1.0), first.grid) == pytest.approx(0.4, abs=0.1)
+
+
+def test_with_the_learned_policy_the_goal_adds_need_near_the_goal():
+    goal = (1.6, 0.3)
+    only_goal = replace(LIMITS, weights=coverage.NeedWeights(0.0, 0.0, 0.0), goal_radius=0.1)
+    pilot = learned_pilot(only_goal)
+    assert not pilot.need(1.0).any()  # nothing needed before a goal is known
+    # The blob is expected at (0.8, 0.5): a goal there draws the need, one elsewhere not.
+    pilot.take_status(status("1", (0.8, 0.5)))
+    assert plateau_x(pilot.need(1.0), pilot.grid) == pytest.approx(0.8, abs=0.1)
+    pilot.take_status(status("1", goal))
+    assert not pilot.need(1.0).any()  # no particle is expected near this goal
+    stale = learned_pilot(replace(LIMITS, goal_radius=0.1))
+    base = stale.need(1.0)
+    stale.take_status(status("1", (0.8, 0.5)))
+    near = stale.need(1.0) - base
+    assert near.max() > 0 and near.min() >= -1e-12  # the goal's need comes on top
+
+
+# --------------------------------------------------------------------------------------
 # The pilot.
 
 
@@ -211,10 +351,15 @@ def make_observer(oid, fov, adaptive=LIMITS, clock=None):
     return Observer(settings, np.random.default_rng(0), pilot), pilot
 
 
-def test_it_keeps_its_static_field_of_view_until_the_first_sets(gyre):
+# The learned policy moves less: most of a stale particle's need is spread over the domain
+# (docs/coverage.md, "What the measured trust says"); the first policy's flies further.
+@pytest.mark.parametrize(
+    "adaptive, flown", [(LIMITS, 0.05), (FIRST, 0.2)], ids=["learned", "first"]
+)
+def test_it_keeps_its_static_field_of_view_until_the_first_sets(gyre, adaptive, flown):
     times, trajectory = gyre
     fov = (0.2, 0.7, 0.2, 0.5)
-    observer, pilot = make_observer("o1", fov)
+    observer, pilot = make_observer("o1", fov, adaptive)
     for i in range(5):
         batch = observer.step(truth_at(i, times[i], trajectory[i]))
         assert batch.field_of_view == fov
@@ -231,7 +376,7 @@ def test_it_keeps_its_static_field_of_view_until_the_first_sets(gyre):
         assert c.rectangle == pytest.approx(coverage.rectangle(c.target, pilot.motion))
     steps = np.hypot(*np.diff(np.array(centres), axis=0).T)
     assert steps.max() <= 0.5 * 0.1 + 1e-9  # the speed limit, per 0.1 time unit
-    assert steps.sum() > 0.2  # it did fly
+    assert steps.sum() > flown  # it did fly
 
 
 def test_a_spent_battery_lands_it_it_sees_nothing_and_claims_nothing(gyre):
@@ -264,7 +409,7 @@ def overlap(a, b) -> float:
     return w * h / ((a[1] - a[0]) * (a[3] - a[2]))
 
 
-def fly_pair(seed: int, read_claims: bool) -> np.ndarray:
+def fly_pair(seed: int, read_claims: bool, adaptive: AdaptiveSettings = LIMITS) -> np.ndarray:
     """Two pilots over 600 double-gyre particles for 6 time units, starting with more than
     half of o1's view shared, fed the sets of the step before from t = 0.3: the share of
     o1's field of view that o2 sees too, at every step from t = 1.5."""
@@ -275,8 +420,8 @@ def fly_pair(seed: int, read_claims: bool) -> np.ndarray:
     ids = np.arange(len(x0))
     clock = Clock()
     pair = [
-        make_observer("o1", (0.3, 0.8, 0.3, 0.6), clock=clock),
-        make_observer("o2", (0.5, 1.0, 0.35, 0.65), clock=clock),
+        make_observer("o1", (0.3, 0.8, 0.3, 0.6), adaptive, clock=clock),
+        make_observer("o2", (0.5, 1.0, 0.35, 0.65), adaptive, clock=clock),
     ]
     assert overlap((0.3, 0.8, 0.3, 0.6), (0.5, 1.0, 0.35, 0.65)) > 0.5
     shared = []
@@ -300,16 +445,27 @@ PAIR_SEEDS = (21, 22, 23)
 
 
 @pytest.mark.parametrize("seed", PAIR_SEEDS)
-def test_two_pilots_that_read_each_others_claims_look_at_different_places(seed):
-    shared = fly_pair(seed, read_claims=True)
+def test_two_pilots_of_the_first_policy_that_read_each_others_claims_look_apart(seed):
+    shared = fly_pair(seed, read_claims=True, adaptive=FIRST)
     assert np.mean(shared < 0.25) >= 0.9, shared
 
 
-def test_without_the_claims_they_often_look_at_the_same_place():
+def test_without_the_claims_the_first_policys_pilots_often_look_at_the_same_place():
     # The control of the test above: the same runs without claims share far more.
-    with_claims = np.mean([fly_pair(seed, True).mean() for seed in PAIR_SEEDS])
-    without = np.mean([fly_pair(seed, False).mean() for seed in PAIR_SEEDS])
+    with_claims = np.mean([fly_pair(seed, True, FIRST).mean() for seed in PAIR_SEEDS])
+    without = np.mean([fly_pair(seed, False, FIRST).mean() for seed in PAIR_SEEDS])
     assert without > 0.2 > 5 * with_claims, (without, with_claims)
+
+
+# The learned policy's pilots part more slowly: the sets here give every particle of the
+# step before, so every need is small and about even, and the nearest candidates win; the
+# claims then push them apart a cell or two at a time. On seeds 11-13 (chosen on) the claims
+# cut the mean share from 0.47-0.83 to 0.24-0.29, at least 0.17 on each seed.
+@pytest.mark.parametrize("seed", PAIR_SEEDS)
+def test_claims_cut_the_view_two_pilots_of_the_learned_policy_share(seed):
+    with_claims, without = fly_pair(seed, True).mean(), fly_pair(seed, False).mean()
+    assert with_claims < without - 0.1, (with_claims, without)
+    assert without > 0.4, without
 
 
 # --------------------------------------------------------------------------------------
