@@ -48,6 +48,19 @@ FieldOfView = tuple[float, float, float, float]
 GRID_CELLS = 40
 """Candidate centres along the domain's longer side (the shorter in proportion, >= 4)."""
 
+POLICIES = ("learned", "first")
+"""Where the need goes (docs/coverage.md): ``learned``, the bench's adaptive arm (where a
+flow field learned from the sightings carries each particle, as far as the measured catch
+rate trusts it); ``first``, the first policy (where each particle was last seen)."""
+STALE_ONLY = NeedWeights(confidence=0.0, stale=1.0, boundary=0.0)
+"""The needs of the bench's adaptive arm (swarm/app/bench_coverage.py), the learned policy's
+default: staleness only."""
+FIRST_NEEDS = NeedWeights()
+"""The first policy's needs: confidence, staleness and boundary, 1 each."""
+CATCH_HORIZON = 10.0
+"""The catch rate's bins span this many stale times (the bench's horizon is 10 of them on
+every flow); older ages share the last bin."""
+
 
 # --------------------------------------------------------------------------------------
 # Pure pieces.
@@ -113,6 +126,22 @@ def live_goals(statuses: Mapping[str, Heard], now: float, timeout: float) -> np.
     return np.array(goals, dtype=float).reshape(-1, 2)
 
 
+def merge_ids(ids: np.ndarray, more: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the sorted union of the sorted ``ids`` and ``more``, the row of each of ``ids`` in
+    it): how the memories below grow when particles they had not heard of come."""
+    merged = np.union1d(ids, np.asarray(more, dtype=np.int64))
+    return merged, np.searchsorted(merged, ids)
+
+
+def rows_of(ids: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """(n,) the row of each of ``wanted`` in the sorted ``ids``, -1 for one not there."""
+    wanted = np.asarray(wanted, dtype=np.int64)
+    if not len(ids):
+        return np.full(len(wanted), -1, dtype=np.intp)
+    rows = np.minimum(np.searchsorted(ids, wanted), len(ids) - 1)
+    return np.where(ids[rows] == wanted, rows, -1)
+
+
 class ParticleMemory:
     """What an observer knows of each particle it has heard of, by id: where it was last
     seen and when, and where it was first known (for the set boundaries)."""
@@ -134,8 +163,7 @@ class ParticleMemory:
         ids, positions = ids[seen], positions[seen]
         new = np.setdiff1d(ids, self.ids)
         if new.size:
-            merged = np.union1d(self.ids, new)
-            rows = np.searchsorted(merged, self.ids)
+            merged, rows = merge_ids(self.ids, new)
             last_seen = np.full(len(merged), -np.inf)
             last, first = np.full((len(merged), 2), np.nan), np.full((len(merged), 2), np.nan)
             last_seen[rows], last[rows], first[rows] = (
@@ -158,11 +186,7 @@ class ParticleMemory:
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
         """(n,) the row of each id, -1 for an id never seen."""
-        ids = np.asarray(ids, dtype=np.int64)
-        if not len(self.ids):
-            return np.full(len(ids), -1, dtype=np.intp)
-        rows = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
-        return np.where(self.ids[rows] == ids, rows, -1)
+        return rows_of(self.ids, ids)
 
     def known(self, ids: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(age (n,), last positions (n, 2), first positions (n, 2)) of ``ids`` at time
@@ -175,6 +199,130 @@ class ParticleMemory:
         return np.maximum(age, 0.0), last, first
 
 
+class LearnedExpectation:
+    """Where an observer expects each particle it has heard of now, and how far it trusts
+    that: the bench's adaptive arm (swarm bench coverage, docs/coverage.md) live and by
+    particle id. From every sighting (its own batches, ``own``; the fused positions of the
+    fleet in the sets, ``fleet``) it keeps the tracks (coverage.Tracks), learns the flow
+    field (coverage.VelocityField, memory ``memory``) from the particles seen twice at most
+    one world step apart, and carries every unseen particle's expected position along it
+    at each of its own batches. The catch rate (coverage.CatchRate) is measured in its own
+    field of view: of the particles expected inside it at a batch, the share it saw.
+
+    The world step is the time between its first two batches: it is the track gap and the
+    catch rate's bin width; the catch rate's bins span ``horizon`` (older ages share the
+    last one). A fused position older than its last batch is carried along the field to
+    that batch's time."""
+
+    def __init__(
+        self,
+        grid: Grid,
+        memory: float,
+        horizon: float,
+        period_x: float | None = None,
+    ):
+        self.grid, self.horizon, self.period_x = grid, horizon, period_x
+        self.ids = np.zeros(0, dtype=np.int64)  # sorted
+        self.tracks = coverage.seed_tracks(np.zeros((0, 2)))
+        self.expected = np.zeros((0, 2))  # at time self.t; NaN: never known
+        self.field = coverage.VelocityField.empty(grid, memory)
+        self.catch: coverage.CatchRate | None = None  # from the second batch on
+        self.step: float | None = None  # the world step (module doc)
+        self.t: float | None = None  # the time of the last own batch
+
+    def _sighting(
+        self, ids: np.ndarray, positions: np.ndarray, t: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (n, 2) by row, mask (n,) of the rows seen at ``t`` that are news: seen
+        later than they were known), the rows grown for particles not heard of before."""
+        ids = np.asarray(ids, dtype=np.int64)
+        positions = np.asarray(positions, dtype=float).reshape(-1, 2)
+        finite = np.isfinite(positions).all(axis=1)
+        ids, positions = ids[finite], positions[finite]
+        new = np.setdiff1d(ids, self.ids)
+        if new.size:
+            merged, old = merge_ids(self.ids, new)
+            n = len(merged)
+            grown = coverage.Tracks(
+                np.full((n, 2), np.nan), np.full(n, -np.inf), np.zeros(n, bool),
+                np.full((n, 2), np.nan),
+            )  # fmt: skip
+            for name in ("position", "known_at", "seen", "velocity"):
+                getattr(grown, name)[old] = getattr(self.tracks, name)
+            expected = np.full((n, 2), np.nan)
+            expected[old] = self.expected
+            self.ids, self.tracks, self.expected = merged, grown, expected
+        rows = np.searchsorted(self.ids, ids)
+        at = np.full((len(self.ids), 2), np.nan)
+        at[rows] = positions
+        seen = np.zeros(len(self.ids), dtype=bool)
+        seen[rows] = t > self.tracks.known_at[rows]
+        return at, seen
+
+    def _carried(self, points: np.ndarray, dt: float) -> np.ndarray:
+        """``points`` carried ``dt`` along the learned field (NaN rows stay NaN)."""
+        out = np.array(points, dtype=float)
+        known = np.isfinite(out).all(axis=1)
+        if dt > 0 and known.any():
+            out[known] = self.field.advance(out[known], dt, self.grid.bounds, self.period_x)
+        return out
+
+    def own(
+        self,
+        ids: np.ndarray,
+        positions: np.ndarray,
+        t: float,
+        centre: Point,
+        motion: Motion,
+    ) -> None:
+        """The observer's own batch at ``t`` (its field of view of ``motion``'s size at
+        ``centre``): the catch rate of what it expected there, then the field and the
+        tracks with what it saw."""
+        at, seen = self._sighting(ids, positions, t)
+        dt = 0.0 if self.t is None else t - self.t
+        if dt > 0 and self.step is None:
+            self.step = dt
+            self.catch = coverage.CatchRate.empty(dt, self.horizon)
+        if dt > 0 and self.catch is not None:
+            ahead = self._carried(self.expected, dt)
+            hoped = coverage.inside(ahead, centre, motion, self.period_x)
+            self.catch = self.catch.learn(t - self.tracks.known_at, hoped, seen)
+        if dt > 0 and self.step is not None:
+            self.field = self.field.learn(self.tracks, at, seen, t, dt, self.step, self.period_x)
+        if dt > 0:
+            self.expected = self._carried(self.expected, dt)  # with the new data
+        self.expected[seen] = at[seen]
+        self.tracks = coverage.observe(self.tracks, at, seen, t, self.step or 0.0, self.period_x)
+        self.t = t if self.t is None else max(self.t, t)
+
+    def fleet(self, ids: np.ndarray, positions: np.ndarray, t: float) -> None:
+        """The fused positions of the fleet at ``t`` (NaN rows: nobody saw them): the field
+        and the tracks with the news, their expected positions carried to the last batch."""
+        at, seen = self._sighting(ids, positions, t)
+        if not seen.any():
+            return
+        if self.step is not None:
+            self.field = self.field.learn(self.tracks, at, seen, t, 0.0, self.step, self.period_x)
+        lag = 0.0 if self.t is None else self.t - t
+        self.expected[seen] = self._carried(at[seen], lag)
+        self.tracks = coverage.observe(self.tracks, at, seen, t, self.step or 0.0, self.period_x)
+
+    def expectation(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(expected positions (n, 2), trust (n,)) of ``ids`` at the last batch's time: NaN
+        and trust 0 for a particle never known (it may be anywhere); else the catch rate at
+        the time since it was last known (1 before the catch rate has data)."""
+        rows = rows_of(self.ids, ids)
+        known = rows >= 0
+        where = np.full((len(rows), 2), np.nan)
+        trust = np.zeros(len(rows))
+        where[known] = self.expected[rows[known]]
+        if known.any():
+            t = self.t if self.t is not None else float(self.tracks.known_at[rows[known]].max())
+            age = t - self.tracks.known_at[rows[known]]
+            trust[known] = 1.0 if self.catch is None else self.catch.rate(age)
+        return where, trust
+
+
 @dataclass(frozen=True)
 class AdaptiveSettings:
     """The policy of an adaptive observer (the flags; docs/coverage.md "Live observers")."""
@@ -182,7 +330,8 @@ class AdaptiveSettings:
     max_speed: float  # domain units per world time unit
     max_turn_rate: float  # rad per world time unit
     endurance: float = math.inf  # world time units aloft
-    weights: NeedWeights = field(default_factory=NeedWeights)
+    flies: str = "learned"  # one of POLICIES
+    weights: NeedWeights = STALE_ONLY
     goal_weight: float = 1.0
     goal_radius: float = 0.2  # domain units
     policy: Policy = field(default_factory=Policy)
@@ -191,6 +340,8 @@ class AdaptiveSettings:
     period_x: float | None = None
 
     def __post_init__(self) -> None:
+        if self.flies not in POLICIES:
+            raise ValueError(f"the policy must be one of {', '.join(POLICIES)}, got {self.flies!r}")
         for name in ("goal_weight", "claim_timeout", "goal_radius"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -269,6 +420,10 @@ class AdaptivePilot:
     def restart(self) -> None:
         """Back to the start (the world restarted): the static phase, a full battery."""
         self.memory = ParticleMemory()
+        a = self.adaptive
+        self.learned = LearnedExpectation(
+            self.grid, a.weights.stale_time, CATCH_HORIZON * a.weights.stale_time, a.period_x
+        )
         self.sets: _Sets | None = None
         self.state: ViewState | None = None  # None: the static phase
         self.centre: Point | None = None  # where the field of view is now
@@ -282,6 +437,7 @@ class AdaptivePilot:
     def take_sets(self, sets: schemas.CoherentSets) -> None:
         if sets.positions is not None:
             self.memory.saw(sets.ids, sets.positions, sets.t)
+            self.learned.fleet(sets.ids, sets.positions, sets.t)
         previous = self.sets
         self.sets = _Sets(sets.t, sets.ids, sets.labels, sets.confidence)
         if previous is not None and np.array_equal(previous.ids, sets.ids):
@@ -344,6 +500,8 @@ class AdaptivePilot:
         if not self.aloft:
             return
         self.memory.saw(batch.ids, batch.positions, batch.t)
+        assert self.centre is not None  # fly() came first
+        self.learned.own(batch.ids, batch.positions, batch.t, self.centre, self.motion)
         scores = self.need(batch.t)
         if scores is None:
             return
@@ -373,7 +531,28 @@ class AdaptivePilot:
         sets = self.sets
         if sets is None:
             return None
+        a = self.adaptive
         age, last, first = self.memory.known(sets.ids, t)
+        boundary = self.boundary(sets, first) if a.weights.boundary > 0 else None
+        need = coverage.particle_need(sets.confidence, age, boundary, a.weights)
+        goals = live_goals(self.statuses, self.clock(), a.claim_timeout)
+        wanted = a.goal_weight > 0 and len(goals) > 0
+        if a.flies == "first":  # every need at the last-seen positions, fully trusted
+            if wanted:
+                need = need + a.goal_weight * goal_proximity(last, goals, a.goal_radius, a.period_x)
+            needs = coverage.need_map(last, need, self.grid, a.period_x)
+        else:  # where the learned field expects them, as far as the catch rate trusts it
+            where, trust = self.learned.expectation(sets.ids)
+            needs = coverage.trusted_need_map(where, need, trust, self.grid, a.period_x)
+            if wanted:  # the goal's need: at the particles expected near a goal
+                near = a.goal_weight * goal_proximity(where, goals, a.goal_radius, a.period_x)
+                needs = needs + coverage.need_map(where, near, self.grid, a.period_x)
+        return coverage.window_scores(needs, self.grid, self.motion, a.period_x)
+
+    def boundary(self, sets: _Sets, first: np.ndarray) -> np.ndarray:
+        """(n,) the set-boundary fraction of the sets' particles, among their 8 nearest
+        neighbours at the first position the observer knew for each (0 for the unknown);
+        the index is rebuilt when more of them become known."""
         known = np.flatnonzero(np.isfinite(first).all(axis=1))
         if sets.neighbours is None or len(known) > len(sets.known):
             sets.known = known
@@ -383,13 +562,7 @@ class AdaptivePilot:
             boundary[sets.known] = coverage.boundary_fraction(
                 sets.labels[sets.known], sets.neighbours
             )
-        a = self.adaptive
-        need = coverage.particle_need(sets.confidence, age, boundary, a.weights)
-        goals = live_goals(self.statuses, self.clock(), a.claim_timeout)
-        if a.goal_weight > 0 and len(goals):
-            need = need + a.goal_weight * goal_proximity(last, goals, a.goal_radius, a.period_x)
-        needs = coverage.need_map(last, need, self.grid, a.period_x)
-        return coverage.window_scores(needs, self.grid, self.motion, a.period_x)
+        return boundary
 
     def peer_claims(self) -> np.ndarray:
         """(m, 2) the targets of the others' claims that count now."""
@@ -596,13 +769,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "nothing (default: unlimited)",
     )
     group.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=d.flies,
+        help="where each particle's need goes: learned (as swarm bench coverage's adaptive "
+        "arm: where a flow field learned from what this observer and the fleet saw carries "
+        "it, in proportion to the catch rate measured in its field of view) or first (the "
+        f"first policy: where it was last seen) (default: {d.flies})",
+    )
+    group.add_argument(
         "--weights",
         type=float,
         nargs=4,
-        default=(1.0, 1.0, 1.0, 1.0),
+        default=None,
         metavar=("CONFIDENCE", "STALE", "BOUNDARY", "GOAL"),
         help="weights of the four needs: low confidence, unseen for long, set boundary, near "
-        "a boat's goal (default: 1 1 1 1)",
+        "a boat's goal (default: 0 1 0 1 with --policy learned, 1 1 1 1 with first)",
     )
     group.add_argument(
         "--stale-time",
@@ -660,7 +842,11 @@ def stray_flags(args: argparse.Namespace) -> list[str]:
 
 def settings_from_args(args: argparse.Namespace, period_x: float | None) -> AdaptiveSettings:
     """The AdaptiveSettings the flags ask for; ValueError naming the flag."""
-    confidence, stale, boundary, goal = args.weights
+    weights = args.weights
+    if weights is None:  # the policy's own needs, and the goal's 1
+        needs = STALE_ONLY if args.policy == "learned" else FIRST_NEEDS
+        weights = (needs.confidence, needs.stale, needs.boundary, 1.0)
+    confidence, stale, boundary, goal = weights
     positive = [
         ("--max-speed", args.max_speed),
         ("--max-turn-rate", args.max_turn_rate),
@@ -673,7 +859,7 @@ def settings_from_args(args: argparse.Namespace, period_x: float | None) -> Adap
     for flag, value in positive:
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{flag} must be a positive number, got {value}")
-    for flag, value in (("--weights", min(args.weights)), ("--claim-timeout", args.claim_timeout)):
+    for flag, value in (("--weights", min(weights)), ("--claim-timeout", args.claim_timeout)):
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{flag} must be non-negative numbers, got {value}")
     if args.grid is not None and min(args.grid) < 1:
@@ -683,6 +869,7 @@ def settings_from_args(args: argparse.Namespace, period_x: float | None) -> Adap
         max_speed=args.max_speed,
         max_turn_rate=args.max_turn_rate,
         endurance=endurance,
+        flies=args.policy,
         weights=NeedWeights(confidence, stale, boundary, args.stale_time),
         goal_weight=goal,
         goal_radius=args.goal_radius,
