@@ -464,6 +464,7 @@ def test_without_the_claims_the_first_policys_pilots_often_look_at_the_same_plac
 @pytest.mark.parametrize("seed", PAIR_SEEDS)
 def test_claims_cut_the_view_two_pilots_of_the_learned_policy_share(seed):
     with_claims, without = fly_pair(seed, True).mean(), fly_pair(seed, False).mean()
+    print(f"\nseed {seed}: shared {with_claims:.2f} with the claims, {without:.2f} without")
     assert with_claims < without - 0.1, (with_claims, without)
     assert without > 0.4, without
 
