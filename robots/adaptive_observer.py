@@ -6,10 +6,14 @@ the fusion's first coherent sets the observer flies its static or bouncing field
 as any observer; after them, at each truth the pilot flies towards the target it chose at
 the previous one (speed and turn limits, battery endurance: coverage.Motion), the
 observer looks, and the pilot chooses the next target from the need of the fusion's
-tracked particles: coverage's confidence, staleness and boundary terms plus a goal term
+tracked particles: coverage's needs (by default staleness only) plus a goal term
 (``goal_proximity``: particles in or near the goal of a boat's mission, from the planner's
 MissionStatus). Staleness is its own: each particle's last sighting, from its own batches
-and from the fused positions in the sets (what the fleet saw). Its claim (target and
+and from the fused positions in the sets (what the fleet saw). By default (the learned
+policy, swarm bench coverage's adaptive arm) the need goes where a flow field learned from
+those sightings carries each particle, as far as the catch rate measured in its own field
+of view trusts that (``LearnedExpectation``); ``--policy first`` puts it where each was
+last seen. Its claim (target and
 rectangle) goes out on ``fleet/observer/<id>/claim``; the others' claims, while fresh and
 their observer present, go to coverage.choose_target. ``AdaptiveLink`` is the zenoh side
 (robots.observer.serve's extras). docs/coverage.md "Live observers" has the rules.

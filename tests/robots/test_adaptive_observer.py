@@ -1,6 +1,7 @@
 """The adaptive observer without zenoh: the claim message, the goal term of the need, which
-claims and goals count, the particle memory, the pilot's phases (static, adaptive,
-landed), two pilots that read each other's claims, and the link's refusals."""
+claims and goals count, the particle memory, what the learned policy learns (the field, the
+catch rate) and where its need goes, the pilot's phases (static, adaptive, landed), two
+pilots that read each other's claims (both policies), and the link's refusals."""
 
 from __future__ import annotations
 
