@@ -29,7 +29,7 @@ FOV2 = (0.5, 1.0, 0.35, 0.65)  # 50% of FOV1 shared
 # The first policy (--policy first), from t = 3, with claims: o2 sees less than half of o1's
 # view at 90% of the times, and under 30% of it on average (with the claims ignored: 98%).
 # Repeated runs give one of two outcomes, by timing: 6-8% on average (most runs) or 19%,
-# peaking at 31%. The learned policy (the default) is run too, and every check but the
+# peaking at 31%. The learned policy (--policy learned) is run too, and every check but the
 # shared view holds for it; its shared view is printed, not asserted: in 5 runs it was 4%
 # to 88% on average (docs/coverage.md, "Live observers").
 SHARED_BELOW, MOST, MEAN_BELOW = 0.5, 0.9, 0.3
