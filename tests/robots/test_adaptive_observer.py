@@ -15,7 +15,6 @@ import pytest
 
 from robots import coverage
 from robots.adaptive_observer import (
-    FIRST_NEEDS,
     STALE_ONLY,
     AdaptiveLink,
     AdaptivePilot,
