@@ -236,7 +236,9 @@ class LocalPoints:
         reach = _REACH_FACTOR * moved  # inf for the first search: the cap below decides
         near = np.flatnonzero(gaps <= 2.0 * reach + self._slack)
         limit = int(_NEAR_FRACTION * self.n)
-        if near.size > limit:  # too many to keep apart: the closest ones, a shorter reach
+        if near.size > limit and limit == 0:  # a handful of points: every search is full
+            near, reach = near[:0], 0.0
+        elif near.size > limit:  # too many to keep apart: the closest ones, a shorter reach
             near = np.argpartition(gaps, limit)[:limit]
             reach = max((float(gaps[near].max()) - self._slack) / 2.0, 0.0)
         rows = self.points[near]

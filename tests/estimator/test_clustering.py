@@ -159,6 +159,18 @@ def test_sets_keep_their_numbers_once_the_operator_settles(gyre_label_history):
         assert (labels == previous).mean() >= 0.9
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7])
+def test_a_handful_of_points_is_clustered_with_every_search_full(n):
+    """Fewer points than it takes to keep a quarter apart (a crowd's window with few
+    people): every search is full, and labels and centres are still Lloyd's."""
+    rng = np.random.default_rng(n)
+    values = rng.normal(size=(n, 2))
+    previous = np.arange(n) % 2
+    clustering = cluster_eigenfunctions(values, 2, rng, previous=previous)
+    nearest = ((values[:, None] - clustering.centers[None]) ** 2).sum(axis=2).argmin(axis=1)
+    np.testing.assert_array_equal(clustering.labels, nearest)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_pruned_searches_give_every_point_its_nearest_centre(seed):
     """LocalPoints searches again only the points a move of the centres could relabel.
