@@ -38,6 +38,16 @@ def both_at(t: float):
     return lambda by_t: {s.positions is None for s in by_t.get(t, ())} == {True, False}
 
 
+def start_fusion(start_process, endpoint: str, tmp_path, name: str, *args: str):
+    """A fusion process on the router, its stats in tmp_path/<name>.json: the single fuser
+    without args, else a shard or the reducer (every sharded part shares the id)."""
+    out = tmp_path / f"{name}.json"
+    identity = "sharded" if args else name
+    argv = swarm_command("fusion", "-e", endpoint, "--no-shm", "--id", identity,
+                         *ESTIMATOR, "--out", str(out), *args)  # fmt: skip
+    return start_process(argv, name=name)
+
+
 @pytest.mark.parametrize("late", [False, True], ids=["together", "shard-1-late"])
 def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
     router, start_process, open_client, tmp_path, late
@@ -47,10 +57,7 @@ def test_two_shards_and_a_reducer_publish_the_single_fusers_sets(
     open_client(router.endpoint).declare_subscriber(keys.FUSION_SETS_KEY, recorder.on_sample)
 
     def fusion(name: str, *args: str):
-        out = tmp_path / f"{name}.json"
-        argv = swarm_command("fusion", *connect, "--id", "sharded" if args else name,
-                             *ESTIMATOR, "--out", str(out), *args)  # fmt: skip
-        return start_process(argv, name=name)
+        return start_fusion(start_process, router.endpoint, tmp_path, name, *args)
 
     fusions = {
         "single": fusion("single"),
@@ -135,10 +142,7 @@ def test_a_last_world_time_lost_on_the_way_to_one_shard_is_fetched_not_waited_fo
     open_client(router.endpoint).declare_subscriber(keys.FUSION_SETS_KEY, recorder.on_sample)
 
     def fusion(name: str, *args: str):
-        out = tmp_path / f"{name}.json"
-        argv = swarm_command("fusion", *connect, "--id", "sharded" if args else name,
-                             *ESTIMATOR, "--out", str(out), *args)  # fmt: skip
-        return start_process(argv, name=name)
+        return start_fusion(start_process, router.endpoint, tmp_path, name, *args)
 
     fusions = {
         "single": fusion("single"),
