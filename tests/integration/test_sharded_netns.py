@@ -160,9 +160,10 @@ def test_four_shards_on_four_hosts_equal_one_fuser(hosts, start_process, tmp_pat
     assert all(c["same_step"] == "True" for c in compared), compared
     assert stats["answers_refused"] == 0 and stats["skipped"] == 0, stats
     assert stats["restores"] == 1, stats
-    # The late shard is asked at least once (its line is awaited above); on a loaded machine
-    # a shard that took its reference incomplete brings more asks (a fresh-clone CI run: 3),
-    # and the results above were equal all the same.
+    # The late shard is asked at least once (its line is awaited above). A fresh-clone CI run
+    # on a loaded machine counted 3 asks, its results equal all the same; why more shards
+    # were asked was not established (the reducer asks every shard again when those at the
+    # agreed time hold different particles).
     assert stats["retracks"] >= 1 and stats["retracks_failed"] == 0, stats
     late_stats = json.loads((tmp_path / f"shard{SHARDS - 1}.json").read_text())
     assert late_stats["retracks"]["done"] >= 1, late_stats["retracks"]
