@@ -28,21 +28,38 @@ def centre_scores(values: np.ndarray, centers: np.ndarray) -> np.ndarray:
     """(n, k) |v - c|^2 - |v|^2 of eigenfunction values (n, d) and centres (k, d): the
     squared distances less a per-row constant (which changes no argmin nor difference). The
     one formula ``predict`` and the soft assignment share, so their argmin and argmax agree."""
-    scores = values @ (-2.0 * centers.T)
-    scores += (centers * centers).sum(axis=1)
+    return _scores_by_centre(values, centers).T
+
+
+def _scores_by_centre(values: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """``centre_scores`` as (k, n)."""
+    scores: np.ndarray = (-2.0 * centers) @ values.T
+    scores += (centers * centers).sum(axis=1)[:, None]
     return scores
 
 
 def boundary_margins(values: np.ndarray, centers: np.ndarray) -> np.ndarray:
     """(n, k) z_j of the module doc: 0 for the nearest centre, and 0 as well for a centre
     that coincides with it (the two cannot be told apart)."""
-    scores = centre_scores(values, centers)
-    nearest = scores.argmin(axis=1)
+    return np.ascontiguousarray(_margins_by_centre(values, centers).T)
+
+
+def _margins_by_centre(values: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """``boundary_margins`` as (k, n), one centre at a time on contiguous rows: every update
+    needs it for every tracked particle, and the (n, k) layout's per-row steps measured
+    slower (tools/update_pieces.py)."""
+    scores = _scores_by_centre(values, centers)
+    nearest = np.zeros(values.shape[0], dtype=np.intp)
+    best = scores[0].copy()
+    for j in range(1, centers.shape[0]):
+        closer = scores[j] < best  # the first of equal centres, as argmin
+        nearest[closer] = j
+        np.minimum(best, scores[j], out=best)
     gaps = ((centers[:, None, :] - centers[None]) ** 2).sum(axis=2)  # (k, k): |c_a - c_j|^2
     inverse = np.divide(1.0, gaps, out=np.zeros_like(gaps), where=gaps > 0)
-    scores -= np.take_along_axis(scores, nearest[:, None], axis=1)
-    scores *= np.take(inverse, nearest, axis=0)
-    scores[np.arange(scores.shape[0]), nearest] = 0.0  # exactly, whatever the rounding
+    scores -= best
+    scores *= inverse[nearest].T
+    scores[nearest, np.arange(values.shape[0])] = 0.0  # exactly, whatever the rounding
     return scores
 
 
@@ -79,29 +96,12 @@ def membership_confidence(
     values: np.ndarray, centers: np.ndarray, temperature: float = TEMPERATURE
 ) -> np.ndarray:
     """(n,) confidence of each point's set (the module doc): ``confidence_of`` the soft
-    assignment, whose top probability is 1 / (sum of the weights).
-
-    The same arithmetic as ``boundary_margins`` and ``_weights``, one centre at a time on
-    contiguous rows: every update computes it for every tracked particle, and the
-    (n, k) layout's per-row steps measured slower (tools/update_pieces.py)."""
+    assignment, whose top probability is 1 / (sum of the weights)."""
     if not temperature > 0:
         raise ValueError(f"temperature must be positive, got {temperature!r}")
-    scores = (-2.0 * centers) @ values.T  # (k, n): |v - c|^2 - |v|^2 less |c|^2
-    scores += (centers * centers).sum(axis=1)[:, None]
-    nearest = np.zeros(values.shape[0], dtype=np.intp)
-    best = scores[0].copy()
-    for j in range(1, centers.shape[0]):
-        closer = scores[j] < best  # the first of equal centres, as argmin
-        nearest[closer] = j
-        np.minimum(best, scores[j], out=best)
-    gaps = ((centers[:, None, :] - centers[None]) ** 2).sum(axis=2)
-    inverse = np.divide(1.0, gaps, out=np.zeros_like(gaps), where=gaps > 0)
-    total = np.zeros(values.shape[0])
-    for j in range(centers.shape[0]):
-        margin = (scores[j] - best) * inverse[nearest, j]
-        margin[nearest == j] = 0.0  # exactly, whatever the rounding
-        margin *= -1.0 / temperature
-        total += np.exp(margin, out=margin)
+    margins = _margins_by_centre(values, centers)
+    margins *= -1.0 / temperature
+    total = np.exp(margins, out=margins).sum(axis=0)
     return _rescaled(1.0 / total, centers.shape[0])
 
 
