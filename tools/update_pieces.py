@@ -9,7 +9,7 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
   contiguous d x n copy: the clustering keeps the copy (estimator.clustering._partials);
 - a snapshot's features Phi = k(Y, Z) R from one n x m kernel block and block by block:
   the solver goes block by block (estimator.solvers.NystromMap);
-- the membership confidence through the (n, k) soft assignment and one centre at a time
+- the membership confidence on the (n, k) layout (as it was) and one centre at a time
   (estimator.confidence.membership_confidence);
 - a warm-started Lloyd run on every point with a full search each step and with the
   bounded searches of estimator.clustering.LocalPoints.
@@ -31,7 +31,7 @@ from estimator import OnlineCoherentSets
 from estimator.benchmark import particle_trajectory
 from estimator.blas import limited_blas
 from estimator.clustering import LocalPoints, centres_of, lloyd_on
-from estimator.confidence import membership_confidence, soft_assignment
+from estimator.confidence import TEMPERATURE, membership_confidence
 
 
 def median_ms(work: Callable[[], object], repeats: int) -> float:
@@ -41,6 +41,21 @@ def median_ms(work: Callable[[], object], repeats: int) -> float:
         work()
         times.append(time.thread_time() - start)
     return 1e3 * float(np.median(times))
+
+
+def confidence_by_rows(values: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """The membership confidence as it was computed before, on the (n, k) layout (the
+    same arithmetic as estimator.confidence, row by row): the form it replaced."""
+    scores = values @ (-2.0 * centres.T) + (centres * centres).sum(axis=1)
+    nearest = scores.argmin(axis=1)
+    gaps = ((centres[:, None, :] - centres[None]) ** 2).sum(axis=2)
+    inverse = np.divide(1.0, gaps, out=np.zeros_like(gaps), where=gaps > 0)
+    scores -= np.take_along_axis(scores, nearest[:, None], axis=1)
+    scores *= np.take(inverse, nearest, axis=0)
+    scores[np.arange(scores.shape[0]), nearest] = 0.0
+    total = np.exp(scores * (-1.0 / TEMPERATURE)).sum(axis=1)
+    k = centres.shape[0]
+    return np.clip((k / total - 1.0) / (k - 1.0), 0.0, 1.0)
 
 
 class FullSearches(LocalPoints):
@@ -87,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         "Phi^T Phi, gemm": lambda: features.T @ features,
         "search product, transposed view": lambda: values[:3] @ (-2.0 * values.T),
         "search product, contiguous copy": lambda: values[:3] @ values_t,
-        "confidence, (n, k) weights": lambda: soft_assignment(values, centres).max(axis=1),
+        "confidence, (n, k) rows": lambda: confidence_by_rows(values, centres),
         "confidence, one centre at a time": lambda: membership_confidence(values, centres),
         "warm Lloyd, full searches": lambda: warm_lloyd(FullSearches),
         "warm Lloyd, bounded searches": lambda: warm_lloyd(LocalPoints),
