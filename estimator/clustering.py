@@ -5,8 +5,8 @@ set from one snapshot to the next needs the same set to keep its number, so ever
 clustering is matched to the previous one (Hungarian assignment on the overlap of their
 members) before it is returned.
 
-Speed matters here (20,000 particles, an update every snapshot): Lloyd iterations are a
-few numpy lines for the small k and dimension of this problem, and the restarts run on a
+Speed matters here (20,000 particles, an update every snapshot): each pass of Lloyd's
+iterations is one compiled call (estimator.lloyd_passes), and the restarts run on a
 bounded subsample whose best centres are then refined on all points.
 """
 
@@ -18,6 +18,8 @@ from typing import Protocol
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+
+from .lloyd_passes import label_sums, lloyd_bounded, lloyd_run, nearest_into, relabel
 
 # k-means++ restarts look at this many points at most; the winner is refined on all.
 RESTART_SAMPLE = 2000
@@ -87,51 +89,19 @@ def centres_of(assignment: Assignment, fallback: np.ndarray) -> np.ndarray:
     return centers
 
 
-def _sums(points: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each set's coordinate sums and count, one bincount per coordinate: the same labels
-    under other numbers give the same sums to the last bit (see ``lloyd``)."""
-    counts = np.bincount(labels, minlength=k)
-    sums = np.stack([np.bincount(labels, weights=col, minlength=k) for col in points.T], axis=1)
+def _sums(points_t: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each set's coordinate sums and count from the transposed points (d x n), its points
+    added in point order: the same labels under other numbers give the same sums to the
+    last bit (see ``lloyd``)."""
+    sums, counts = label_sums(points_t, labels, k)
     return sums, counts
 
 
-def _partials(points_t: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """|p - c|^2 - |p|^2 for every centre (rows) and point (columns). The points come
-    transposed (d x n, contiguous; LocalPoints makes the copy once): the product on them
-    measured faster than on the transposed view of an n x d array, the more so the more
-    points (tools/update_pieces.py)."""
-    partial: np.ndarray = (-2.0 * centers) @ points_t
-    partial += (centers * centers).sum(axis=1)[:, None]
-    return partial
-
-
-def _nearest(points_t: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the nearest centre and |p - c|^2 - |p|^2 for it (|p|^2 does not change which
-    centre is nearest). A loop over the few centres beats a row-wise argmin by far."""
-    partial = _partials(points_t, centers)
-    labels = np.zeros(partial.shape[1], dtype=np.intp)
-    best = partial[0].copy()
-    for j in range(1, centers.shape[0]):
-        closer = partial[j] < best
-        labels[closer] = j
-        np.minimum(best, partial[j], out=best)
-    return labels, best
-
-
-def _two_nearest(
-    points_t: np.ndarray, centers: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``_nearest`` and the second-nearest centre's |p - c|^2 - |p|^2 (inf for one centre)."""
-    partial = _partials(points_t, centers)
-    labels = np.zeros(partial.shape[1], dtype=np.intp)
-    best = partial[0].copy()
-    second = np.full(partial.shape[1], np.inf)
-    for j in range(1, centers.shape[0]):
-        closer = partial[j] < best
-        labels[closer] = j
-        np.minimum(second, np.where(closer, best, partial[j]), out=second)
-        np.minimum(best, partial[j], out=best)
-    return labels, best, second
+def _nearest(points_t: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Index of each point's nearest centre (points transposed, d x n)."""
+    labels = np.empty(points_t.shape[1], dtype=np.intp)
+    nearest_into(points_t, centers, labels, np.empty(points_t.shape[1]))
+    return labels
 
 
 def inertia_of(
@@ -145,78 +115,39 @@ def inertia_of(
 
 
 def _inertia(points: np.ndarray, centers: np.ndarray) -> float:
-    labels, _ = _nearest(np.ascontiguousarray(points.T), centers)
-    sums, counts = _sums(points, labels, centers.shape[0])
+    points_t = np.ascontiguousarray(points.T)
+    sums, counts = _sums(points_t, _nearest(points_t, centers), centers.shape[0])
     return inertia_of(float((points * points).sum()), centers, sums, counts)
 
 
 @dataclass(frozen=True)
-class _Bounds:
-    """A full search, and the few points whose label later centres may change.
-
-    A point whose nearest centre is nearer than any other by ``gap`` (in distance) keeps its
-    label while no centre has moved more than gap / 2 from ``centers`` (the triangle
-    inequality). Points with a gap up to 2 ``reach`` are kept apart (``index``, their gaps
-    and coordinates), so that while the centres stay within ``reach`` a search and the sums
-    touch only them, not all n points.
-    """
+class _Labelled:
+    """Every point labelled by its nearest of ``centers``, with each set's sums."""
 
     centers: np.ndarray
     labels: np.ndarray
-    reach: float
-    index: np.ndarray
-    gaps: np.ndarray
-    points: np.ndarray
-    points_t: np.ndarray
-
-
-@dataclass(frozen=True)
-class _Labelled:
-    """The points labelled by their nearest of ``centers``, with each set's sums: the
-    labels of ``bounds.index`` in ``near``, every other point's as in ``bounds.labels``."""
-
-    centers: np.ndarray
-    bounds: _Bounds
-    near: np.ndarray
     sums: np.ndarray
     counts: np.ndarray
-
-    @property
-    def labels(self) -> np.ndarray:
-        labels = self.bounds.labels.copy()
-        labels[self.bounds.index] = self.near
-        return labels
-
-
-# The points kept apart for later searches are at most this fraction of them; past it,
-# searching them all costs no more.
-_NEAR_FRACTION = 0.25
-# Bounds taken after the centres moved by M cover moves up to this many times M: Lloyd's
-# later steps are smaller, and their sum is what the bounds must cover.
-_REACH_FACTOR = 3.0
 
 
 class LocalPoints:
     """A point set held in one array (optionally with the previous clustering's labels).
 
-    Lloyd's iterations late in a run move few labels, and an update's k-means runs them
-    from centres near the answer: after a full search, later searches look only at the
-    points whose label the centres' moves could change (``_Bounds``), and the sums change
-    by the points that changed label. Labels are every point's nearest centre, as a full
-    search gives.
+    Every label is the point's nearest centre (estimator.lloyd_passes). A search from the
+    last one's labels changes the sums by the points that changed set instead of adding
+    them all up again, and a whole Lloyd run (``lloyd``) is one compiled call that searches
+    at each step only the points the centres' moves could relabel.
     """
 
     def __init__(self, points: np.ndarray, previous: np.ndarray | None = None):
         self.points = points
         self.previous = previous
         self._points_t = np.ascontiguousarray(points.T)
-        self._norms = (points * points).sum(axis=1)
-        self.total_norm = float(self._norms.sum())
-        # Distances come from |p|^2 - 2 p.c + |c|^2: rounding leaves them this uncertain.
-        self._slack = 1e-6 * (1.0 + float(np.sqrt(self._norms.max(initial=0.0))))
-        self._bounds: _Bounds | None = None
+        norms = np.einsum("ij,ij->i", points, points)
+        self.total_norm = float(norms.sum())
+        # The bounds on distances are sums of rounded square roots: this covers their error.
+        self._slack = 1e-9 * (1.0 + math.sqrt(float(norms.max(initial=0.0))))
         self._last: _Labelled | None = None
-        self._changes: tuple[_Labelled | None, int] = (None, 0)  # since which labelling
 
     @property
     def n(self) -> int:
@@ -229,76 +160,43 @@ class LocalPoints:
         """Each point's nearest of ``centers``."""
         return self._labelled(centers).labels
 
-    def _full_search(self, centers: np.ndarray, moved: float) -> _Bounds:
-        labels, best, second = _two_nearest(self._points_t, centers)
-        distance = np.sqrt(np.maximum(best + self._norms, 0.0))
-        gaps = np.sqrt(np.maximum(second + self._norms, 0.0)) - distance
-        reach = _REACH_FACTOR * moved  # inf for the first search: the cap below decides
-        near = np.flatnonzero(gaps <= 2.0 * reach + self._slack)
-        limit = int(_NEAR_FRACTION * self.n)
-        if near.size > limit and limit == 0:  # a handful of points: every search is full
-            near, reach = near[:0], 0.0
-        elif near.size > limit:  # too many to keep apart: the closest ones, a shorter reach
-            near = np.argpartition(gaps, limit)[:limit]
-            reach = max((float(gaps[near].max()) - self._slack) / 2.0, 0.0)
-        rows = self.points[near]
-        return _Bounds(centers.copy(), labels, reach, near, gaps[near], rows, rows.T.copy())
-
     def _labelled(self, centers: np.ndarray) -> _Labelled:
         last = self._last
         if last is not None and np.array_equal(last.centers, centers):
             return last
-        bounds, k = self._bounds, centers.shape[0]
-        self._changes = (None, 0)  # set again below when counted
-        moved = np.inf
-        if bounds is not None and bounds.centers.shape == centers.shape:
-            moved = float(np.sqrt(((centers - bounds.centers) ** 2).sum(axis=1)).max())
-        if bounds is None or not moved <= bounds.reach:
-            bounds = self._bounds = self._full_search(centers, moved)
-            sums, counts = _sums(self.points, bounds.labels, k)
-            near = bounds.labels[bounds.index]
-        else:
-            # From the full search's labels, not the last search's: the centres' distance
-            # from the bounds' is not monotone, so a point revisited before may not be now,
-            # and then its label is the full search's again.
-            near = bounds.labels[bounds.index]
-            revisit = np.flatnonzero(bounds.gaps <= 2.0 * moved + self._slack)
-            near[revisit] = _nearest(bounds.points_t[:, revisit], centers)[0]
-            if last is not None and last.bounds is bounds:
-                changed = np.flatnonzero(near != last.near)
-                self._changes = (last, int(changed.size))
-                new, old = near[changed], last.near[changed]
-                index = np.arange(k)[:, None]
-                step = (new == index).astype(float) - (old == index)  # +1 joined, -1 left
-                sums = last.sums + step @ bounds.points[changed]
-                counts = last.counts + np.bincount(new, minlength=k) - np.bincount(old, minlength=k)
-            else:
-                labels = bounds.labels.copy()
-                labels[bounds.index] = near
-                sums, counts = _sums(self.points, labels, k)
-        self._last = _Labelled(centers.copy(), bounds, near, sums, counts)
+        labels = _nearest(self._points_t, centers)
+        self._last = _Labelled(centers.copy(), labels, *_sums(self._points_t, labels, len(centers)))
         return self._last
+
+    def _moved_from(self, before: _Labelled, centers: np.ndarray) -> tuple[_Labelled, int]:
+        """The labelling for ``centers`` from ``before``'s, and how many labels changed."""
+        labels, sums, counts = before.labels.copy(), before.sums.copy(), before.counts.copy()
+        changed = relabel(self._points_t, centers, labels, sums, counts)
+        self._last = _Labelled(centers.copy(), labels, sums, counts)
+        return self._last, int(changed)
 
     def assign(self, centers: np.ndarray, against: np.ndarray | None = None) -> Assignment:
         changed = 0
-        if against is not None:
-            before = self._labelled(against)
+        if against is None:
             labelled = self._labelled(centers)
-            if self._changes[0] is before:  # counted as the labels were updated
-                changed = self._changes[1]
-            elif labelled.bounds is before.bounds:  # only the points kept apart can differ
-                changed = int(np.count_nonzero(labelled.near != before.near))
-            else:
-                changed = int(np.count_nonzero(labelled.labels != before.labels))
+        elif np.array_equal(against, centers):
+            labelled = self._labelled(centers)
         else:
-            labelled = self._labelled(centers)
+            labelled, changed = self._moved_from(self._labelled(against), centers)
         inertia = inertia_of(self.total_norm, centers, labelled.sums, labelled.counts)
-        return Assignment(labelled.sums, labelled.counts, inertia, changed)
+        return Assignment(labelled.sums.copy(), labelled.counts.copy(), inertia, changed)
+
+    def lloyd(self, centers: np.ndarray, max_iter: int) -> Centres:
+        """``lloyd_on`` this point set, with the same result as its generic loop."""
+        start = np.ascontiguousarray(centers, dtype=float)
+        labels, found, sums, counts = lloyd_bounded(self._points_t, start, max_iter, self._slack)
+        self._last = _Labelled(found.copy(), labels, sums, counts)
+        return Centres(found, inertia_of(self.total_norm, found, sums, counts))
 
     def previous_sums(self, n_sets: int) -> Assignment:
         if self.previous is None:
             raise ValueError("no previous clustering")
-        return Assignment(*_sums(self.points, self.previous, n_sets))
+        return Assignment(*_sums(self._points_t, self.previous, n_sets))
 
     def overlap(self, centers: np.ndarray, n_sets: int) -> np.ndarray:
         if self.previous is None:
@@ -315,7 +213,10 @@ class Centres:
 
 
 def lloyd_on(points: PointSet, centers: np.ndarray, max_iter: int = 100) -> Centres:
-    """Lloyd's k-means iterations from the given centres until no label changes."""
+    """Lloyd's k-means iterations from the given centres until no label changes (a local
+    array's run is compiled whole, ``LocalPoints.lloyd``)."""
+    if isinstance(points, LocalPoints):
+        return points.lloyd(centers, max_iter)
     assignment = points.assign(centers)
     for _ in range(max_iter):
         new_centers = centres_of(assignment, centers)
@@ -328,25 +229,14 @@ def lloyd_on(points: PointSet, centers: np.ndarray, max_iter: int = 100) -> Cent
 
 def lloyd(points: np.ndarray, centers: np.ndarray, max_iter: int = 100) -> Clustering:
     """Lloyd's k-means iterations on one array from the given centres until no label
-    changes: the restarts' path (a subsample, from seeds far from the answer, so most
-    labels move and bounds would not pay). Each iteration is a handful of whole-array
-    operations: the search, and every set's sums and count as one product with the
-    points' indicator matrix."""
+    changes: the restarts' path (a subsample, from seeds far from the answer), the whole
+    run one compiled call (estimator.lloyd_passes)."""
     points_t = np.ascontiguousarray(points.T)
-    augmented = np.hstack([points, np.ones((points.shape[0], 1))])
-    k, d = centers.shape
-    index = np.arange(k)[:, None]
-    labels, _ = _nearest(points_t, centers)
-    for _ in range(max_iter):
-        totals = (labels == index).astype(float) @ augmented
-        centers = centres_of(Assignment(totals[:, :d], totals[:, d]), centers)
-        new_labels, _ = _nearest(points_t, centers)
-        if np.array_equal(new_labels, labels):
-            break
-        labels = new_labels
-    # The sums again by bincount: restarts that found the same sets under other numbers
-    # then tie exactly, and the first of them wins in every fusion, single or sharded.
-    sums, counts = _sums(points, labels, k)
+    labels, centers = lloyd_run(points_t, np.ascontiguousarray(centers, dtype=float), max_iter)
+    # Centres and inertia from the sums in point order: restarts that found the same sets
+    # under other numbers then tie exactly, and the first of them wins in every fusion,
+    # single or sharded.
+    sums, counts = _sums(points_t, labels, centers.shape[0])
     centers = centres_of(Assignment(sums, counts), centers)
     total_norm = float((points * points).sum())
     return Clustering(labels, centers, inertia_of(total_norm, centers, sums, counts))
@@ -379,16 +269,6 @@ def kmeans_plusplus(points: np.ndarray, n_sets: int, rng: np.random.Generator) -
         centers[j] = points[candidates[best]]
         nearest = potentials[best]
     return centers
-
-
-def aligned(centers: np.ndarray, to: np.ndarray) -> np.ndarray:
-    """``centers`` reordered so that row j is the one paired with ``to[j]`` (one-to-one,
-    least total squared distance)."""
-    cost = ((centers[:, None, :] - to[None, :, :]) ** 2).sum(axis=2)
-    rows, cols = linear_sum_assignment(cost)
-    out = np.empty_like(centers)
-    out[cols] = centers[rows]
-    return out
 
 
 def label_mapping(labels: np.ndarray, previous: np.ndarray, n_sets: int) -> np.ndarray:
@@ -497,9 +377,7 @@ def cluster_points(
         # at another one, a little better, than the followed run.
         if fresh.inertia < _inertia(sample, best.centers):
             refined = (
-                # In the followed sets' order (the numbers are matched to the previous
-                # sets' at the end anyway), the search bounds of the followed run hold.
-                lloyd_on(points, aligned(fresh.centers, best.centers))
+                lloyd_on(points, fresh.centers)
                 if subsampled
                 else Centres(fresh.centers, fresh.inertia)
             )

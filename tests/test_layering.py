@@ -32,6 +32,7 @@ ESTIMATOR_CORE = (
     "estimator.solvers",
     "estimator.kernels",
     "estimator.clustering",
+    "estimator.lloyd_passes",
     "estimator.confidence",
     "estimator.set_count",
     "estimator.accumulator",

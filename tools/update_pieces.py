@@ -5,14 +5,15 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
 
 - ``Phi^T Phi`` as a symmetric rank-k update (syrk) and as a full product (gemm): the
   solver uses gemm (estimator.solvers.feature_products);
-- the k-means search's product on the transposed view of an n x d array and on a
-  contiguous d x n copy: the clustering keeps the copy (estimator.clustering._partials);
 - a snapshot's features Phi = k(Y, Z) R from one n x m kernel block and block by block:
   the solver goes block by block (estimator.solvers.NystromMap);
 - the membership confidence on the (n, k) layout (as it was) and one centre at a time
   (estimator.confidence.membership_confidence);
-- a warm-started Lloyd run on every point with a full search each step and with the
-  bounded searches of estimator.clustering.LocalPoints.
+- Lloyd's k-means in numpy (a few whole-array calls per step, as it was) and compiled
+  (estimator.lloyd_passes): a restart's run on the 2,000-point subsample, and a
+  warm-started run on every point (numpy with a full search each step; compiled with the
+  bounded searches of LocalPoints.lloyd). Before the compiled passes, the numpy run with
+  bounded searches measured 2.27 ms at 20,000 (this tool, commit e2ba02d).
 
     .venv/bin/python tools/update_pieces.py --particles 20000
 """
@@ -30,7 +31,14 @@ import scipy.linalg
 from estimator import OnlineCoherentSets
 from estimator.benchmark import particle_trajectory
 from estimator.blas import limited_blas
-from estimator.clustering import LocalPoints, centres_of, lloyd_on
+from estimator.clustering import (
+    RESTART_SAMPLE,
+    LocalPoints,
+    centres_of,
+    kmeans_plusplus,
+    lloyd,
+    lloyd_on,
+)
 from estimator.confidence import TEMPERATURE, membership_confidence
 
 
@@ -58,13 +66,34 @@ def confidence_by_rows(values: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return np.clip((k / total - 1.0) / (k - 1.0), 0.0, 1.0)
 
 
-class FullSearches(LocalPoints):
-    """LocalPoints whose every search looks at all points (no bounds kept)."""
+def numpy_lloyd(points: np.ndarray, centers: np.ndarray, max_iter: int = 100) -> np.ndarray:
+    """Lloyd's iterations as numpy whole-array steps (the form the compiled run replaced):
+    nearest centre by one product and a loop over the centres, sums by the indicator
+    product. Returns the labels."""
+    points_t = np.ascontiguousarray(points.T)
+    augmented = np.hstack([points, np.ones((points.shape[0], 1))])
+    index = np.arange(centers.shape[0])[:, None]
 
-    def _labelled(self, centers):
-        self._bounds = None
-        self._last = None
-        return super()._labelled(centers)
+    def nearest(centers: np.ndarray) -> np.ndarray:
+        partial = (-2.0 * centers) @ points_t + (centers * centers).sum(axis=1)[:, None]
+        labels = np.zeros(partial.shape[1], dtype=np.intp)
+        best = partial[0].copy()
+        for j in range(1, centers.shape[0]):
+            labels[partial[j] < best] = j
+            np.minimum(best, partial[j], out=best)
+        return labels
+
+    labels = nearest(centers)
+    for _ in range(max_iter):
+        totals = (labels == index).astype(float) @ augmented
+        filled = totals[:, -1] > 0
+        centers = centers.copy()
+        centers[filled] = totals[filled, :-1] / totals[filled, -1:]
+        new_labels = nearest(centers)
+        if np.array_equal(new_labels, labels):
+            break
+        labels = new_labels
+    return labels
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,11 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     values = estimator.eigenfunctions_
     features = estimator.solver_.features_x.astype(np.float32)
     centres = estimator.cluster_centers_
-    values_t = np.ascontiguousarray(values.T)  # made once per k-means, as LocalPoints does
 
-    def warm_lloyd(points_type: type[LocalPoints]) -> None:
-        points = points_type(values, previous_labels)
-        lloyd_on(points, centres_of(points.previous_sums(3), previous_centres))
+    warm_start = centres_of(LocalPoints(values, previous_labels).previous_sums(3), previous_centres)
+    sample = values[np.random.default_rng(0).choice(n, min(n, RESTART_SAMPLE), replace=False)]
+    restart_start = kmeans_plusplus(sample, 3, np.random.default_rng(1))
 
     feature_map = estimator.solver_.feature_map
     projection = feature_map.projection.astype(np.float32)
@@ -100,12 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         "features, block by block": lambda: feature_map(snapshot, np.float32),
         "Phi^T Phi, syrk": lambda: scipy.linalg.blas.ssyrk(1.0, features, trans=1, lower=1),
         "Phi^T Phi, gemm": lambda: features.T @ features,
-        "search product, transposed view": lambda: values[:3] @ (-2.0 * values.T),
-        "search product, contiguous copy": lambda: values[:3] @ values_t,
         "confidence, (n, k) rows": lambda: confidence_by_rows(values, centres),
         "confidence, one centre at a time": lambda: membership_confidence(values, centres),
-        "warm Lloyd, full searches": lambda: warm_lloyd(FullSearches),
-        "warm Lloyd, bounded searches": lambda: warm_lloyd(LocalPoints),
+        "restart Lloyd, numpy": lambda: numpy_lloyd(sample, restart_start),
+        "restart Lloyd, compiled": lambda: lloyd(sample, restart_start),
+        "warm Lloyd, numpy full searches": lambda: numpy_lloyd(values, warm_start),
+        "warm Lloyd, compiled bounded": lambda: lloyd_on(LocalPoints(values), warm_start),
     }
     print(f"n = {n:,}, features {features.shape[1]}, one BLAS thread, median CPU ms:")
     with limited_blas(1):

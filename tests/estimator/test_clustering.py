@@ -195,3 +195,36 @@ def test_pruned_searches_give_every_point_its_nearest_centre(seed):
         for j in range(k):
             np.testing.assert_allclose(assignment.sums[j], points[nearest == j].sum(axis=0))
         np.testing.assert_allclose(assignment.inertia, squared.min(axis=1).sum(), rtol=1e-9)
+
+
+class _Generic:
+    """A point set seen only through the PointSet protocol (as a shard's reducer sees
+    them), so lloyd_on takes its generic loop, not LocalPoints' compiled run."""
+
+    def __init__(self, points):
+        self._points = points
+
+    def __getattr__(self, name):
+        return getattr(self._points, name)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_lloyd_run_is_the_generic_loop(seed):
+    """LocalPoints' whole-run Lloyd (bounded searches, compiled) ends where the protocol's
+    step-by-step loop ends, to the last bit, and every label is its point's nearest centre
+    by a brute-force search."""
+    from estimator.clustering import LocalPoints, lloyd_on
+
+    rng = np.random.default_rng(seed)
+    k, n, d = int(rng.integers(2, 10)), int(rng.integers(50, 4000)), int(rng.integers(1, 5))
+    points = rng.normal(size=(n, d)) * rng.uniform(0.1, 10.0) + 5.0 * rng.normal(size=d)
+    start = points[rng.choice(n, k, replace=False)]
+    compiled = lloyd_on(LocalPoints(points), start)
+    generic = lloyd_on(_Generic(LocalPoints(points)), start)
+    np.testing.assert_array_equal(compiled.centers, generic.centers)
+    assert compiled.inertia == generic.inertia
+    squared = ((points[:, None, :] - compiled.centers[None]) ** 2).sum(axis=2)
+    labels = LocalPoints(points).nearest(compiled.centers)
+    np.testing.assert_array_equal(labels, squared.argmin(axis=1))
+    means = np.stack([points[labels == j].mean(axis=0) for j in np.unique(labels)])
+    np.testing.assert_allclose(compiled.centers[np.unique(labels)], means, rtol=1e-9, atol=1e-12)
