@@ -89,18 +89,28 @@ def centres_of(assignment: Assignment, fallback: np.ndarray) -> np.ndarray:
     return centers
 
 
+# The compiled passes are compiled once per argument type and layout: these give each
+# argument the one type the passes were warmed up with (lloyd_passes.warm_up).
+def _transposed(points: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(points.T, dtype=np.float64)
+
+
+def _centres(centers: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(centers, dtype=np.float64)
+
+
 def _sums(points_t: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Each set's coordinate sums and count from the transposed points (d x n), its points
     added in point order: the same labels under other numbers give the same sums to the
     last bit (see ``lloyd``)."""
-    sums, counts = label_sums(points_t, labels, k)
+    sums, counts = label_sums(points_t, np.ascontiguousarray(labels, dtype=np.intp), int(k))
     return sums, counts
 
 
 def _nearest(points_t: np.ndarray, centers: np.ndarray) -> np.ndarray:
     """Index of each point's nearest centre (points transposed, d x n)."""
     labels = np.empty(points_t.shape[1], dtype=np.intp)
-    nearest_into(points_t, centers, labels, np.empty(points_t.shape[1]))
+    nearest_into(points_t, _centres(centers), labels, np.empty(points_t.shape[1]))
     return labels
 
 
@@ -115,7 +125,7 @@ def inertia_of(
 
 
 def _inertia(points: np.ndarray, centers: np.ndarray) -> float:
-    points_t = np.ascontiguousarray(points.T)
+    points_t = _transposed(points)
     sums, counts = _sums(points_t, _nearest(points_t, centers), centers.shape[0])
     return inertia_of(float((points * points).sum()), centers, sums, counts)
 
@@ -142,7 +152,7 @@ class LocalPoints:
     def __init__(self, points: np.ndarray, previous: np.ndarray | None = None):
         self.points = points
         self.previous = previous
-        self._points_t = np.ascontiguousarray(points.T)
+        self._points_t = _transposed(points)
         norms = np.einsum("ij,ij->i", points, points)
         self.total_norm = float(norms.sum())
         # The bounds on distances are sums of rounded square roots: this covers their error.
@@ -171,7 +181,7 @@ class LocalPoints:
     def _moved_from(self, before: _Labelled, centers: np.ndarray) -> tuple[_Labelled, int]:
         """The labelling for ``centers`` from ``before``'s, and how many labels changed."""
         labels, sums, counts = before.labels.copy(), before.sums.copy(), before.counts.copy()
-        changed = relabel(self._points_t, centers, labels, sums, counts)
+        changed = relabel(self._points_t, _centres(centers), labels, sums, counts)
         self._last = _Labelled(centers.copy(), labels, sums, counts)
         return self._last, int(changed)
 
@@ -188,8 +198,9 @@ class LocalPoints:
 
     def lloyd(self, centers: np.ndarray, max_iter: int) -> Centres:
         """``lloyd_on`` this point set, with the same result as its generic loop."""
-        start = np.ascontiguousarray(centers, dtype=float)
-        labels, found, sums, counts = lloyd_bounded(self._points_t, start, max_iter, self._slack)
+        labels, found, sums, counts = lloyd_bounded(
+            self._points_t, _centres(centers), int(max_iter), self._slack
+        )
         self._last = _Labelled(found.copy(), labels, sums, counts)
         return Centres(found, inertia_of(self.total_norm, found, sums, counts))
 
@@ -231,8 +242,8 @@ def lloyd(points: np.ndarray, centers: np.ndarray, max_iter: int = 100) -> Clust
     """Lloyd's k-means iterations on one array from the given centres until no label
     changes: the restarts' path (a subsample, from seeds far from the answer), the whole
     run one compiled call (estimator.lloyd_passes)."""
-    points_t = np.ascontiguousarray(points.T)
-    labels, centers = lloyd_run(points_t, np.ascontiguousarray(centers, dtype=float), max_iter)
+    points_t = _transposed(points)
+    labels, centers = lloyd_run(points_t, _centres(centers), int(max_iter))
     # Centres and inertia from the sums in point order: restarts that found the same sets
     # under other numbers then tie exactly, and the first of them wins in every fusion,
     # single or sharded.

@@ -182,3 +182,17 @@ def lloyd_bounded(points_t, start, max_iter, slack):  # pragma: no cover - compi
         if changed == 0:
             break
     return labels, centers, sums, counts
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every pass for the argument types the clustering
+    gives them, so that a service's first update does not wait for the compiler (a few
+    seconds the first time on a machine, a fraction of a second after)."""
+    points_t = np.zeros((1, 2))
+    centers = np.array([[0.0], [1.0]])
+    labels = np.zeros(2, np.intp)
+    nearest_into(points_t, centers, labels, np.empty(2))
+    sums, counts = label_sums(points_t, labels, 2)
+    relabel(points_t, centers, labels, sums, counts)
+    lloyd_run(points_t, centers, 1)
+    lloyd_bounded(points_t, centers, 1, 1e-9)

@@ -21,6 +21,19 @@ from support import (
 )
 
 # --------------------------------------------------------------------------------------
+# Compiled code
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kmeans_passes() -> None:
+    """Compile the k-means passes into their cache once, before any test starts a service
+    process: on a fresh clone every process would otherwise compile them (seconds each)."""
+    from estimator.lloyd_passes import warm_up
+
+    warm_up()
+
+
+# --------------------------------------------------------------------------------------
 # Ports
 
 
