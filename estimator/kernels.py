@@ -55,7 +55,7 @@ class GaussianKernel:
 
     def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
         """[k(a_i, b_j)] in ``dtype``: one matrix product on augmented coordinates gives
-        every exponent, then one exp in place (three passes over the block, not six)."""
+        every exponent, then one exp in place (two passes over the block)."""
         a, b = embed_periodic(a, self.period), embed_periodic(b, self.period)
         # Distances do not change under a shift: centred on b's mean, |a|^2 and |b|^2 stay
         # small, so |a|^2 - 2 a.b + |b|^2 cancels away few digits (in float32 too).
@@ -72,7 +72,9 @@ class GaussianKernel:
             scale * (b * b).sum(axis=1),
         )
         exponent = left @ right.T  # scale |a_i - b_j|^2
-        np.minimum(exponent, 0.0, out=exponent)  # rounding must not give a k above 1
+        # Not clamped at 0: rounding can leave a coincident pair's exponent an ulp or two
+        # above it (k = 1 + 1e-7 in single precision), no worse than every other entry's
+        # rounding, and a clamp would cost another pass over the block.
         return np.exp(exponent, out=exponent)
 
 
