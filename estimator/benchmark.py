@@ -33,7 +33,7 @@ from tqdm import tqdm
 from robots.flows import DoubleGyre, advect, uniform_particles
 
 from .clustering import cluster_eigenfunctions
-from .lloyd_passes import warm_up
+from .compiled import warm_up
 from .online import OnlineCoherentSets
 
 log = logging.getLogger(__name__)
@@ -179,7 +179,7 @@ def _blas_threads() -> int | None:
 def measure_estimator(trajectory: np.ndarray, params: dict, n_compared: int) -> dict:
     """Child: feed ``trajectory[0]`` then every later snapshot to one estimator, timing each
     call; eigenvalues, eigenfunction values and labels as they were after ``n_compared``
-    updates. The compiled k-means passes are loaded first, as a service does at its start
+    updates. The compiled passes are loaded first, as a service does at its start
     (a once-per-process cost, not an update's)."""
     warm_up()
     memory = memory_start()

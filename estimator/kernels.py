@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .checks import number_in, positive_int, positive_number
+from .kernel_passes import gaussian_block
 
 KERNELS = ("gaussian", "polynomial")
 
@@ -54,14 +55,25 @@ class GaussianKernel:
     period: tuple[float | None, ...] = ()
 
     def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        """[k(a_i, b_j)] in ``dtype``: one matrix product on augmented coordinates gives
-        every exponent, then one exp in place (two passes over the block)."""
+        """[k(a_i, b_j)] in ``dtype``. In single precision the compiled block
+        (estimator.kernel_passes: distances and exp fused); in double one matrix product on
+        augmented coordinates gives every exponent, then one exp in place."""
         a, b = embed_periodic(a, self.period), embed_periodic(b, self.period)
-        # Distances do not change under a shift: centred on b's mean, |a|^2 and |b|^2 stay
-        # small, so |a|^2 - 2 a.b + |b|^2 cancels away few digits (in float32 too).
+        # Distances do not change under a shift: centred on b's mean, the coordinates stay
+        # small, so float32 keeps them to a few 1e-7 of the domain (and |a|^2 - 2 a.b + |b|^2
+        # cancels away few digits).
         shift = b.mean(axis=0)
         a, b = a - shift, b - shift
         scale = -0.5 / self.sigma**2
+        if np.dtype(dtype) == np.float32:
+            out = np.empty((a.shape[0], b.shape[0]), np.float32)
+            gaussian_block(
+                np.ascontiguousarray(a, np.float32),
+                np.ascontiguousarray(b.T, np.float32),
+                scale,
+                out,
+            )
+            return out
         d = a.shape[1]
         left = np.empty((a.shape[0], d + 2), dtype)
         left[:, :d], left[:, d], left[:, d + 1] = a, (a * a).sum(axis=1), 1.0
@@ -72,9 +84,9 @@ class GaussianKernel:
             scale * (b * b).sum(axis=1),
         )
         exponent = left @ right.T  # scale |a_i - b_j|^2
-        # Not clamped at 0: rounding can leave a coincident pair's exponent an ulp or two
-        # above it (k = 1 + 1e-7 in single precision), no worse than every other entry's
-        # rounding, and a clamp would cost another pass over the block.
+        # Not clamped at 0: rounding can leave a coincident pair's exponent an ulp above it
+        # (k = 1 + 2e-16), no worse than every other entry's rounding, and a clamp would
+        # cost another pass over the block.
         return np.exp(exponent, out=exponent)
 
 

@@ -25,10 +25,10 @@ from support import (
 
 
 @pytest.fixture(scope="session", autouse=True)
-def compiled_kmeans_passes() -> None:
-    """Compile the k-means passes into their cache once, before any test starts a service
+def compiled_passes() -> None:
+    """Compile the estimator's passes into their cache once, before any test starts a service
     process: on a fresh clone every process would otherwise compile them (seconds each)."""
-    from estimator.lloyd_passes import warm_up
+    from estimator.compiled import warm_up
 
     warm_up()
 

@@ -33,6 +33,8 @@ ESTIMATOR_CORE = (
     "estimator.kernels",
     "estimator.clustering",
     "estimator.lloyd_passes",
+    "estimator.kernel_passes",
+    "estimator.compiled",
     "estimator.confidence",
     "estimator.set_count",
     "estimator.accumulator",

@@ -16,9 +16,9 @@ from estimator.assembly import REFERENCE_PATIENCE, SnapshotAssembler
 from estimator.checkpoint import CheckpointError, FusionCheckpoint, check_compatible
 from estimator.checkpoint import load as load_checkpoint
 from estimator.checks import positive_int, positive_number
+from estimator.compiled import warm_up
 from estimator.fuser import Fuser, summarise_ms
 from estimator.kernels import KERNELS
-from estimator.lloyd_passes import warm_up
 from estimator.online import OnlineCoherentSets
 from estimator.services.checkpoints import CheckpointWriter
 from estimator.services.fusion import FusionService
@@ -402,7 +402,7 @@ def serve(
     """Run the service until a signal (or until the running world turns out not to be the
     checkpoint's): (exit code, that problem or None)."""
     estimator = make_estimator(args)
-    warm_up()  # the compiled k-means passes, before the first update waits for them
+    warm_up()  # the compiled passes, before the first update waits for them
     assembler = SnapshotAssembler(
         args.window,
         min_observed=args.min_observed,

@@ -50,6 +50,30 @@ def test_gaussian_gram_symmetric_unit_diagonal(points):
     np.testing.assert_allclose(np.diag(gram), 1.0, rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("period", [None, (2.0, None)], ids=["plain", "x wraps"])
+def test_gaussian_gram_in_single_precision_is_the_formula_rounded(period):
+    """The compiled float32 block (kernel_passes) against the double formula: each entry's
+    relative error within 5e-7 (1 + |exponent|) (float32 coordinates round the exponent,
+    so the error grows with it) and 4e-7 absolute, 0 below e^-87, never above 1; far from
+    the origin (coordinates of 1e5, as a projected map's) as accurate. The float32 path it
+    replaced (one product on augmented coordinates) was 20 times further off here."""
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(-3.0, 3.0, size=(1000, 2)), rng.uniform(-3.0, 3.0, size=(37, 2))
+    sigma = 0.4  # exponents from 0 to about -225: past e^-87 as well
+    kernel = GaussianKernel(sigma, () if period is None else period)
+    double = kernel.gram(a, b)
+    kept = double > np.exp(-87.0)
+    exponent = np.log(double[kept])
+    for offset in (0.0, 1e5):
+        single = kernel.gram(a + offset, b + offset, np.float32)
+        assert single.dtype == np.float32 and single.shape == (1000, 37)
+        assert single.max() <= 1.0
+        relative = np.abs(single[kept] - double[kept]) / double[kept]
+        assert (relative <= 5e-7 * (1.0 + np.abs(exponent))).all(), relative.max()
+        assert (single[double < 1e-39] == 0.0).all()
+        assert np.abs(single - double).max() < 4e-7
+
+
 def test_squared_distances_never_negative():
     """Rounding in |a|^2 + |b|^2 - 2 a.b must not give negative squared distances."""
     a = np.random.default_rng(0).normal(size=(50, 2)) * 1e3  # unclamped minimum: -9e-10
