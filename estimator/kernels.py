@@ -56,8 +56,7 @@ class GaussianKernel:
 
     def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
         """[k(a_i, b_j)] in ``dtype``. In single precision the compiled block
-        (estimator.kernel_passes: distances and exp fused); in double one matrix product on
-        augmented coordinates gives every exponent, then one exp in place."""
+        (estimator.kernel_passes: distances and exp fused), in double ``augmented_gaussian``."""
         a, b = embed_periodic(a, self.period), embed_periodic(b, self.period)
         # Distances do not change under a shift: centred on b's mean, the coordinates stay
         # small, so float32 keeps them to a few 1e-7 of the domain (and |a|^2 - 2 a.b + |b|^2
@@ -74,20 +73,28 @@ class GaussianKernel:
                 out,
             )
             return out
-        d = a.shape[1]
-        left = np.empty((a.shape[0], d + 2), dtype)
-        left[:, :d], left[:, d], left[:, d + 1] = a, (a * a).sum(axis=1), 1.0
-        right = np.empty((b.shape[0], d + 2), dtype)
-        right[:, :d], right[:, d], right[:, d + 1] = (
-            (-2.0 * scale) * b,
-            scale,
-            scale * (b * b).sum(axis=1),
-        )
-        exponent = left @ right.T  # scale |a_i - b_j|^2
-        # Not clamped at 0: rounding can leave a coincident pair's exponent an ulp above it
-        # (k = 1 + 2e-16), no worse than every other entry's rounding, and a clamp would
-        # cost another pass over the block.
-        return np.exp(exponent, out=exponent)
+        return augmented_gaussian(a, b, scale, dtype)
+
+
+def augmented_gaussian(a: np.ndarray, b: np.ndarray, scale: float, dtype: type) -> np.ndarray:
+    """[exp(scale |a_i - b_j|^2)] from one matrix product on augmented coordinates
+    [a, |a|^2, 1] . [-2 scale b, scale, scale |b|^2] (every exponent), then one exp in place:
+    the double-precision path (in single precision the compiled block is 20 times nearer
+    the formula, tools/update_pieces.py times the two)."""
+    d = a.shape[1]
+    left = np.empty((a.shape[0], d + 2), dtype)
+    left[:, :d], left[:, d], left[:, d + 1] = a, (a * a).sum(axis=1), 1.0
+    right = np.empty((b.shape[0], d + 2), dtype)
+    right[:, :d], right[:, d], right[:, d + 1] = (
+        (-2.0 * scale) * b,
+        scale,
+        scale * (b * b).sum(axis=1),
+    )
+    exponent = left @ right.T  # scale |a_i - b_j|^2
+    # Not clamped at 0: rounding can leave a coincident pair's exponent an ulp above it
+    # (k = 1 + 2e-16), no worse than every other entry's rounding, and a clamp would cost
+    # another pass over the block.
+    return np.exp(exponent, out=exponent)
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
 
 - ``Phi^T Phi`` as a symmetric rank-k update (syrk) and as a full product (gemm): the
   solver uses gemm (estimator.solvers.feature_products);
+- a snapshot's n x m single-precision kernel block from one product on augmented
+  coordinates and an exp (as it was) and compiled (estimator.kernel_passes);
 - a snapshot's features Phi = k(Y, Z) R from one n x m kernel block and block by block:
   the solver goes block by block (estimator.solvers.NystromMap);
 - the membership confidence on the (n, k) layout (as it was) and one centre at a time
@@ -40,6 +42,7 @@ from estimator.clustering import (
     lloyd_on,
 )
 from estimator.confidence import TEMPERATURE, membership_confidence
+from estimator.kernels import augmented_gaussian
 
 
 def median_ms(work: Callable[[], object], repeats: int) -> float:
@@ -123,7 +126,17 @@ def main(argv: list[str] | None = None) -> int:
     def features_whole() -> None:
         feature_map.kernel.gram(snapshot, feature_map.landmarks, np.float32) @ projection
 
+    centred = snapshot - feature_map.landmarks.mean(axis=0)  # as GaussianKernel.gram shifts
+    landmarks = feature_map.landmarks - feature_map.landmarks.mean(axis=0)
+    scale = -0.5 / feature_map.kernel.sigma**2
+
     rows = {
+        "kernel block, augmented product": lambda: augmented_gaussian(
+            centred, landmarks, scale, np.float32
+        ),
+        "kernel block, compiled": lambda: feature_map.kernel.gram(
+            snapshot, feature_map.landmarks, np.float32
+        ),
         "features, one n x m block": features_whole,
         "features, block by block": lambda: feature_map(snapshot, np.float32),
         "Phi^T Phi, syrk": lambda: scipy.linalg.blas.ssyrk(1.0, features, trans=1, lower=1),
