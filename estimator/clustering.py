@@ -26,6 +26,12 @@ RESTART_SAMPLE = 2000
 # Once there is a previous clustering to start from, this many fresh restarts join it:
 # the warm start follows the sets, the fresh ones keep a bad early start from sticking.
 RESTARTS_WITH_PREVIOUS = 2
+# A refined restart replaces the followed sets only when its inertia is lower by more than
+# this fraction. Below it the two are a tie the arithmetic cannot break: single-precision
+# eigenfunction values differ from double ones by up to a few 1e-6, and that was enough to
+# send the two precisions to different ones of two such fixed points (swarm bench
+# estimator's worst snapshot); a tie keeps the followed sets, which also keeps them still.
+INERTIA_TIE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -392,7 +398,7 @@ def cluster_points(
                 if subsampled
                 else Centres(fresh.centers, fresh.inertia)
             )
-            if refined.inertia < best.inertia:
+            if refined.inertia < best.inertia * (1.0 - INERTIA_TIE):
                 best = refined
     mapping = mapping_of(points.overlap(best.centers, n_sets))
     centers = np.empty_like(best.centers)
