@@ -485,9 +485,10 @@ def evaluate_targets(comparison: list[dict], scale: dict, large: dict | None) ->
         "scale_peak_mb": scale["peak_abs_mb"],
         "scale_ari_vs_today_min": scale["ari_vs_today_min"],
         "scale_ari_vs_today_final": scale["ari_vs_today_final"],
-        "nystrom_ari_vs_exact": min(row["ari_vs_exact"] for row in nystrom),
-        "nystrom_eig_err_vs_exact": max(row["eig_err_vs_exact"] for row in nystrom),
     }
+    if nystrom:  # none with --scale-only
+        measured["nystrom_ari_vs_exact"] = min(row["ari_vs_exact"] for row in nystrom)
+        measured["nystrom_eig_err_vs_exact"] = max(row["eig_err_vs_exact"] for row in nystrom)
     if large is not None:
         measured["large_update_ms_median"] = large["update_ms_median"]
         measured["large_peak_mb"] = large["peak_abs_mb"]
@@ -508,8 +509,9 @@ def evaluate_targets(comparison: list[dict], scale: dict, large: dict | None) ->
     out["scale_ari_vs_today_min"]["note"] = (
         "worst snapshot; compare the sets' own change between consecutive snapshots"
     )
-    out["nystrom_ari_vs_exact"]["note"] = "worst (min) over the comparison sizes"
-    out["nystrom_eig_err_vs_exact"]["note"] = "worst (max) over the comparison sizes, top 3"
+    if nystrom:
+        out["nystrom_ari_vs_exact"]["note"] = "worst (min) over the comparison sizes"
+        out["nystrom_eig_err_vs_exact"]["note"] = "worst (max) over the comparison sizes, top 3"
     return out
 
 
@@ -688,6 +690,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="particles, landmarks, k-means")
     parser.add_argument(
+        "--scale-only",
+        action="store_true",
+        help="only the paper's scale (n = 20,000, 200 updates, against today's solver): "
+        "about 1 min, for other seeds",
+    )
+    parser.add_argument(
         "--deeptime-blas-threads",
         type=int,
         default=None,
@@ -701,6 +709,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {"seed": args.seed}
     if args.deeptime_blas_threads is not None:
         overrides["deeptime_blas_threads"] = args.deeptime_blas_threads or None
+    if args.scale_only:
+        overrides.update(comparison_sizes=(), large_n=None)
     settings = Settings.quick(**overrides) if args.quick else Settings(**overrides)
     results = run_benchmark(settings)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -95,21 +95,26 @@ def centres_of(assignment: Assignment, fallback: np.ndarray) -> np.ndarray:
     return centers
 
 
-# The compiled passes are compiled once per argument type and layout: these give each
-# argument the one type the passes were warmed up with (lloyd_passes.warm_up).
+# The compiled passes are compiled once per argument type, layout and writability (a
+# message's arrays are read-only): these give each argument the one type the passes were
+# warmed up with (lloyd_passes.warm_up), copying only when it has another.
+def _as_passes_take(array: np.ndarray, dtype: type) -> np.ndarray:
+    return np.require(array, dtype, ["C_CONTIGUOUS", "WRITEABLE"])
+
+
 def _transposed(points: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(points.T, dtype=np.float64)
+    return _as_passes_take(points.T, np.float64)
 
 
 def _centres(centers: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(centers, dtype=np.float64)
+    return _as_passes_take(centers, np.float64)
 
 
 def _sums(points_t: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Each set's coordinate sums and count from the transposed points (d x n), its points
     added in point order: the same labels under other numbers give the same sums to the
     last bit (see ``lloyd``)."""
-    sums, counts = label_sums(points_t, np.ascontiguousarray(labels, dtype=np.intp), int(k))
+    sums, counts = label_sums(points_t, _as_passes_take(labels, np.intp), int(k))
     return sums, counts
 
 

@@ -228,3 +228,26 @@ def test_the_compiled_lloyd_run_is_the_generic_loop(seed):
     np.testing.assert_array_equal(labels, squared.argmin(axis=1))
     means = np.stack([points[labels == j].mean(axis=0) for j in np.unique(labels)])
     np.testing.assert_allclose(compiled.centers[np.unique(labels)], means, rtol=1e-9, atol=1e-12)
+
+
+def test_read_only_inputs_use_the_warmed_up_compiled_passes():
+    """A message's arrays are read-only, and numba compiles a pass again for every new
+    argument type (seconds, in the middle of a service's update): after warm_up, clustering
+    read-only values and labels adds no compiled version of any pass."""
+    from estimator import lloyd_passes
+    from estimator.clustering import LocalPoints, lloyd_on
+
+    lloyd_passes.warm_up()
+    passes = [lloyd_passes.nearest_into, lloyd_passes.label_sums, lloyd_passes.relabel,
+              lloyd_passes.lloyd_run, lloyd_passes.lloyd_bounded]  # fmt: skip
+    warmed = [len(compiled.signatures) for compiled in passes]
+    rng = np.random.default_rng(5)
+    values, previous = rng.normal(size=(3000, 3)), np.arange(3000) % 3
+    values.flags.writeable = previous.flags.writeable = False
+    clustering = cluster_eigenfunctions(values, 3, rng, previous=previous)
+    centres = clustering.centers.copy()
+    centres.flags.writeable = False
+    points = LocalPoints(values, previous)
+    lloyd_on(points, centres)
+    points.assign(centres + 0.01, against=centres)
+    assert [len(compiled.signatures) for compiled in passes] == warmed
