@@ -9,6 +9,7 @@ import math
 import time
 from pathlib import Path
 
+from estimator.compiled import warm_up
 from estimator.crowd import CrowdMonitor
 from estimator.crowd.cli import add_protocol_arguments, settings_from_args
 from estimator.services.crowd_live import CrowdService, estimate_dict
@@ -68,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, ConfigError) as exc:  # bad flags: usage errors
         log.error("%s", exc)
         return 2
+    warm_up()  # the compiled passes, before the first window's fit waits for them
     ok = True
     try:
         with StopSignal() as stop, open_session(conf) as session:
