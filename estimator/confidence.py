@@ -58,8 +58,10 @@ def _margins_by_centre(values: np.ndarray, centers: np.ndarray) -> np.ndarray:
     gaps = ((centers[:, None, :] - centers[None]) ** 2).sum(axis=2)  # (k, k): |c_a - c_j|^2
     inverse = np.divide(1.0, gaps, out=np.zeros_like(gaps), where=gaps > 0)
     scores -= best
-    scores *= inverse[nearest].T
-    scores[nearest, np.arange(values.shape[0])] = 0.0  # exactly, whatever the rounding
+    for j, row in enumerate(scores):  # a gather per centre: the (n, k) one measured slower
+        row *= inverse[:, j][nearest]
+    n = values.shape[0]
+    scores.reshape(-1)[nearest * n + np.arange(n)] = 0.0  # exactly, whatever the rounding
     return scores
 
 

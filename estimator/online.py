@@ -507,8 +507,9 @@ def _value_scale(values: np.ndarray) -> np.ndarray:
 def value_moments(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per column: the sum of squares and the value of largest magnitude (the first such).
     Those of disjoint particle sets combine: sums add, the larger magnitude wins."""
-    peak = values[np.abs(values).argmax(axis=0), np.arange(values.shape[1])]
-    return (values**2).sum(axis=0), peak
+    columns = np.ascontiguousarray(values.T)  # reductions along rows, not down columns
+    peak = columns[np.arange(columns.shape[0]), np.abs(columns).argmax(axis=1)]
+    return np.einsum("ij,ij->i", columns, columns), peak
 
 
 def value_scale_of(sum_squares: np.ndarray, peak: np.ndarray, n: int) -> np.ndarray:
