@@ -9,13 +9,15 @@ observer looks, and the pilot chooses the next target from the need of the fusio
 tracked particles: coverage's needs (by default staleness only) plus a goal term
 (``goal_proximity``: particles in or near the goal of a boat's mission, from the planner's
 MissionStatus). Staleness is its own: each particle's last sighting, from its own batches
-and from the fused positions in the sets (what the fleet saw). By default (the learned
+and from the fused positions in the sets (what the fleet saw), aged on the fleet's clock
+(as of the sets' lag: the others' sightings come a step late). By default (the learned
 policy, swarm bench coverage's adaptive arm) the need goes where a flow field learned from
 those sightings carries each particle, as far as the catch rate measured in its own field
 of view trusts that (``LearnedExpectation``); ``--policy first`` puts it where each was
 last seen. Its claim (target and
 rectangle) goes out on ``fleet/observer/<id>/claim``; the others' claims, while fresh and
-their observer present, go to coverage.choose_target. ``AdaptiveLink`` is the zenoh side
+their observer present, go to coverage.choose_target, except one that came onto its own
+place (``give_way``). ``AdaptiveLink`` is the zenoh side
 (robots.observer.serve's extras). docs/coverage.md "Live observers" has the rules.
 
 Over 600 lines: the pilot, its link and its flags are one feature, in that order.
@@ -93,10 +95,21 @@ def goal_proximity(
 
 @dataclass(frozen=True)
 class Heard:
-    """A message of a peer and when it came (time.monotonic())."""
+    """A message of a peer and when it came (time.monotonic()); for a claim, whether its
+    target ``moved`` from that of the peer's claim heard before it (a first one has not:
+    nothing says it did)."""
 
     message: schemas.ObserverClaim | schemas.MissionStatus
     received: float
+    moved: bool = False
+
+
+@dataclass(frozen=True)
+class Claimed:
+    """A claim's target and whether it moved from the claim before it (``give_way``)."""
+
+    target: Point
+    moved: bool = False
 
 
 def live_claims(
@@ -104,16 +117,39 @@ def live_claims(
     now: float,
     timeout: float,
     left: Callable[[str], bool] = lambda _: False,
-) -> np.ndarray:
-    """(m, 2) the targets of the claims that still count: received within ``timeout``
-    seconds of ``now`` and from an observer not ``left`` (its presence token gone)."""
-    targets = [
-        heard.message.target
+) -> dict[str, Claimed]:
+    """The claims that still count, by observer: received within ``timeout`` seconds of
+    ``now`` and from an observer not ``left`` (its presence token gone)."""
+    return {
+        observer: Claimed(heard.message.target, heard.moved)
         for observer, heard in sorted(claims.items())
         if isinstance(heard.message, schemas.ObserverClaim)
         and now - heard.received <= timeout
         and not left(observer)
-    ]
+    }
+
+
+def give_way(
+    own: Claimed | None,
+    observer_id: str,
+    peers: Mapping[str, Claimed],
+    motion: Motion,
+    period_x: float | None = None,
+) -> np.ndarray:
+    """(m, 2) the targets of the ``peers``' claims that the observer ``observer_id``, whose
+    own last claim is ``own`` (None: it has claimed nothing), keeps off (choose_target's
+    claims). A place goes to whoever claimed it first: every claim counts except one that
+    moved onto the observer's own (its target inside the field of view, of ``motion``'s
+    size, that the observer claimed) while its own stayed, and, when both moved at once, the
+    claim of a peer ranked after it (ids in order). Two observers that answer each other's
+    claims of the step before at the same time would otherwise both leave a place they both
+    chose, both choose the same next one, and so on (docs/coverage.md, "Live observers")."""
+    targets = []
+    for observer, claim in sorted(peers.items()):
+        if own is not None and claim.moved and (not own.moved or observer > observer_id):
+            if coverage.inside(np.array([claim.target]), own.target, motion, period_x)[0]:
+                continue  # it came onto this observer's place: it is the one to give way
+        targets.append(claim.target)
     return np.array(targets, dtype=float).reshape(-1, 2)
 
 
@@ -385,6 +421,7 @@ class _Sets:
     ids: np.ndarray
     labels: np.ndarray
     confidence: np.ndarray | None
+    lag: float | None = None  # world time from t to the first batch after them (``need``)
     neighbours: np.ndarray | None = None  # coverage.neighbour_index of the known rows
     known: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
 
@@ -437,6 +474,7 @@ class AdaptivePilot:
         self.flown = 0.0
         self.last_t: float | None = None
         self.landed_logged = False
+        self.claimed: Claimed | None = None  # its last claim (give_way)
 
     # ------------------------------------------------------------------ inputs
 
@@ -453,7 +491,12 @@ class AdaptivePilot:
         """Keep ``claim``; False (ignored) if it is this observer's own."""
         if claim.observer == self.observer_id:
             return False
-        self.claims[claim.observer] = Heard(claim, self.clock())
+        before = self.claims.get(claim.observer)
+        moved = False  # a first claim: nothing says it moved
+        if before is not None and isinstance(before.message, schemas.ObserverClaim):
+            same = before.message.seq == claim.seq  # the same claim heard again
+            moved = before.moved if same else tuple(before.message.target) != tuple(claim.target)
+        self.claims[claim.observer] = Heard(claim, self.clock(), moved)
         return True
 
     def take_status(self, status: schemas.MissionStatus) -> None:
@@ -538,7 +581,14 @@ class AdaptivePilot:
         if sets is None:
             return None
         a = self.adaptive
-        age, last, first = self.memory.known(sets.ids, t)
+        # The ages on the fleet's clock: what the others saw comes only with the sets, a
+        # world step or more after they saw it, so at t their views would look staler than
+        # its own and draw it there (docs/coverage.md, "Live observers"). So the ages are
+        # taken as of t less the sets' lag (how old they were at the first batch after
+        # them); its own sightings since count as age 0.
+        if sets.lag is None:
+            sets.lag = max(0.0, t - sets.t)
+        age, last, first = self.memory.known(sets.ids, t - sets.lag)
         boundary = self.boundary(sets, first) if a.weights.boundary > 0 else None
         need = coverage.particle_need(sets.confidence, age, boundary, a.weights)
         goals = live_goals(self.statuses, self.clock(), a.claim_timeout)
@@ -571,8 +621,10 @@ class AdaptivePilot:
         return boundary
 
     def peer_claims(self) -> np.ndarray:
-        """(m, 2) the targets of the others' claims that count now."""
-        return live_claims(self.claims, self.clock(), self.adaptive.claim_timeout, self.left)
+        """(m, 2) the targets of the others' claims that count now and that it gives way to
+        (``give_way``)."""
+        peers = live_claims(self.claims, self.clock(), self.adaptive.claim_timeout, self.left)
+        return give_way(self.claimed, self.observer_id, peers, self.motion, self.adaptive.period_x)
 
     def claim(self, stamp: float | None = None) -> schemas.ObserverClaim | None:
         """Where it is going to look (where it is, in the static phase); None while landed
@@ -589,6 +641,8 @@ class AdaptivePilot:
             rectangle=coverage.rectangle(target, self.motion),
         )
         self.claim_seq += 1
+        moved = self.claimed is not None and self.claimed.target != target
+        self.claimed = Claimed(target, moved)
         return claim
 
 

@@ -19,10 +19,13 @@ from robots.adaptive_observer import (
     AdaptiveLink,
     AdaptivePilot,
     AdaptiveSettings,
+    Claimed,
+    FieldOfView,
     Heard,
     LearnedExpectation,
     ParticleMemory,
     default_grid,
+    give_way,
     goal_proximity,
     live_claims,
     live_goals,
@@ -154,8 +157,49 @@ def test_only_fresh_claims_of_observers_still_present_count():
         "o4": Heard(claim(observer="o4", target=(1.05, 0.5), rectangle=(1, 1.1, 0.4, 0.6)), 99.5),
     }
     got = live_claims(claims, now=100.0, timeout=3.0, left=lambda o: o == "o4")
-    np.testing.assert_array_equal(got, [[1.0, 0.5]])  # o3 too old, o4 gone
-    assert live_claims({}, 100.0, 3.0).shape == (0, 2)
+    assert got == {"o2": Claimed((1.0, 0.5))}  # o3 too old, o4 gone
+    assert live_claims({}, 100.0, 3.0) == {}
+
+
+MOTION = coverage.Motion(0.5, 0.3, 0.5, math.pi)
+
+
+def test_a_place_goes_to_whoever_claimed_it_first_and_at_once_to_the_first_ranked():
+    here, near, far = (1.0, 0.5), (1.1, 0.55), (0.3, 0.5)  # near: inside its rectangle
+    stayed, moved = Claimed(here), Claimed(here, moved=True)
+    # A claim that did not move counts, wherever it is; so does one that moved elsewhere.
+    for own in (stayed, moved, None):
+        got = give_way(own, "o2", {"o1": Claimed(near), "o3": Claimed(far, moved=True)}, MOTION)
+        np.testing.assert_array_equal(got, [near, far])
+    # One that moved onto its place while it stayed: that one gives way, not this one.
+    assert give_way(stayed, "o2", {"o1": Claimed(near, moved=True)}, MOTION).shape == (0, 2)
+    # Both moved onto each other at once: the first-ranked (o1 before o2) keeps the place.
+    assert give_way(moved, "o1", {"o2": Claimed(near, moved=True)}, MOTION).shape == (0, 2)
+    np.testing.assert_array_equal(
+        give_way(moved, "o2", {"o1": Claimed(near, moved=True)}, MOTION), [near]
+    )
+    # Onto means its target inside this observer's field of view: one only overlapping counts.
+    edge = (1.3, 0.5)  # overlaps half of the rectangle, its centre outside it
+    np.testing.assert_array_equal(
+        give_way(moved, "o1", {"o2": Claimed(edge, moved=True)}, MOTION), [edge]
+    )
+
+
+def test_a_claim_moved_if_its_target_differs_from_the_one_heard_before_it():
+    pilot = AdaptivePilot("o1", SIZE, BOX, LIMITS, Clock())
+    for seq, target, moved in [(0, (1.0, 0.5), False), (1, (1.0, 0.5), False),
+                               (2, (1.2, 0.5), True), (2, (1.2, 0.5), True),
+                               (3, (1.2, 0.5), False)]:  # fmt: skip
+        rectangle = coverage.rectangle(target, pilot.motion)
+        pilot.take_claim(claim(observer="o2", seq=seq, target=target, rectangle=rectangle))
+        assert pilot.claims["o2"].moved is moved, seq
+    assert pilot.claimed is None  # it has claimed nothing: every claim counts
+    pilot.centre, pilot.last_t = (0.5, 0.5), 0.0
+    pilot.claim()
+    assert pilot.claimed == Claimed((0.5, 0.5))
+    pilot.target = (0.7, 0.5)
+    pilot.claim()
+    assert pilot.claimed == Claimed((0.7, 0.5), moved=True)
 
 
 def test_only_goals_of_missions_under_way_and_heard_lately_count():
@@ -412,33 +456,50 @@ def overlap(a, b) -> float:
     return w * h / ((a[1] - a[0]) * (a[3] - a[2]))
 
 
-def fly_pair(seed: int, read_claims: bool, adaptive: AdaptiveSettings = LIMITS) -> np.ndarray:
-    """Two pilots over 600 double-gyre particles for 6 time units, starting with more than
-    half of o1's view shared, fed the sets of the step before from t = 0.3: the share of
-    o1's field of view that o2 sees too, at every step from t = 1.5."""
+def fly_pair(
+    seed: int,
+    read_claims: bool,
+    adaptive: AdaptiveSettings = LIMITS,
+    fusion: bool = False,
+    particles: int = 600,
+    since: float = 1.5,
+    fovs: tuple[FieldOfView, FieldOfView] = ((0.3, 0.8, 0.3, 0.6), (0.5, 1.0, 0.35, 0.65)),
+) -> np.ndarray:
+    """Two pilots over double-gyre ``particles`` for 6 time units, starting from ``fovs``
+    (by default with more than half of o1's view shared), fed the sets of the step before
+    from t = 0.3: the share of o1's field of view that o2 sees too, at every step from
+    t = ``since``. Each reads the other's claim of the step before. The sets give every
+    particle's position, or with ``fusion`` what the fusion gives: its particles are those
+    seen at t = 0, their positions what the two saw (NaN for the rest)."""
     flow = DoubleGyre()
-    x0 = uniform_particles(flow, 600, np.random.default_rng(seed))
+    x0 = uniform_particles(flow, particles, np.random.default_rng(seed))
     times = np.round(np.arange(61) * 0.1, 10)
     trajectory = advect(flow, x0, times)
-    ids = np.arange(len(x0))
     clock = Clock()
     pair = [
-        make_observer("o1", (0.3, 0.8, 0.3, 0.6), adaptive, clock=clock),
-        make_observer("o2", (0.5, 1.0, 0.35, 0.65), adaptive, clock=clock),
+        make_observer(oid, fov, adaptive, clock=clock)
+        for oid, fov in zip(("o1", "o2"), fovs, strict=True)
     ]
-    assert overlap((0.3, 0.8, 0.3, 0.6), (0.5, 1.0, 0.35, 0.65)) > 0.5
-    shared = []
+    assert overlap(*fovs) > 0.5
+    shared, fused, tracked = [], x0, np.arange(len(x0))
     for i, t in enumerate(times):
         if i >= 3:
-            sets = sets_of(ids, trajectory[i - 1], times[i - 1], np.full(len(ids), 0.5))
+            sets = sets_of(tracked, fused[tracked], times[i - 1], np.full(len(tracked), 0.5))
             for _, pilot in pair:
                 pilot.take_sets(sets)
         batches = [observer.step(truth_at(i, t, trajectory[i])) for observer, _ in pair]
+        fused = trajectory[i].copy()
+        if fusion:
+            fused[:] = np.nan
+            for batch in batches:
+                fused[batch.ids] = batch.positions
+            if i == 0:
+                tracked = np.flatnonzero(np.isfinite(fused[:, 0]))
         claims = [pilot.claim() for _, pilot in pair]
         if read_claims:
             assert pair[0][1].take_claim(claims[1]) and pair[1][1].take_claim(claims[0])
             assert not pair[0][1].take_claim(claims[0])  # its own is no claim
-        if i >= 15:
+        if t >= since - 1e-9:
             shared.append(overlap(batches[0].field_of_view, batches[1].field_of_view))
     return np.array(shared)
 
@@ -460,16 +521,62 @@ def test_without_the_claims_the_first_policys_pilots_often_look_at_the_same_plac
     assert without > 0.2 > 5 * with_claims, (without, with_claims)
 
 
-# The learned policy's pilots part more slowly: the sets here give every particle of the
-# step before, so every need is small and about even, and the nearest candidates win; the
-# claims then push them apart a cell or two at a time. On seeds 11-13 (chosen on) the claims
-# cut the mean share from 0.47-0.83 to 0.24-0.29, at least 0.17 on each seed.
+# The learned policy's pilots, fed the sets as the fusion makes them (only what the two saw,
+# a step late), in the integration test's run (800 particles, shares from t = 3): each
+# counts the other's sightings on the fleet's clock, so the other's view does not look
+# staler than its own and draw it there, and of two that chose the same place at once one
+# gives way (give_way). The thresholds are the first policy's live ones
+# (tests/integration/test_adaptive_observers.py); before both changes seed 21 shared 0.60.
 @pytest.mark.parametrize("seed", PAIR_SEEDS)
-def test_claims_cut_the_view_two_pilots_of_the_learned_policy_share(seed):
-    with_claims, without = fly_pair(seed, True).mean(), fly_pair(seed, False).mean()
-    print(f"\nseed {seed}: shared {with_claims:.2f} with the claims, {without:.2f} without")
-    assert with_claims < without - 0.1, (with_claims, without)
-    assert without > 0.4, without
+def test_two_pilots_of_the_learned_policy_fed_as_by_the_fusion_look_apart(seed):
+    with_claims = fly_pair(seed, True, fusion=True, particles=800, since=3.0)
+    without = fly_pair(seed, False, fusion=True, particles=800, since=3.0)
+    print(
+        f"\nseed {seed}: shared {with_claims.mean():.2f} with claims, {without.mean():.2f} without"
+    )
+    assert np.mean(with_claims < 0.5) >= 0.9 and with_claims.mean() < 0.3, with_claims.round(2)
+    assert without.mean() > with_claims.mean() + 0.1, (without.mean(), with_claims.mean())
+
+
+def test_two_pilots_in_the_same_place_with_the_same_need_part():
+    # The same view, the same data, each reading the other's claim of the step before: both
+    # choose the same target; then both keep off it and both choose the next one, and so on,
+    # unless one keeps the place they both moved onto (the first-ranked, o1).
+    same = ((0.3, 0.8, 0.3, 0.6), (0.3, 0.8, 0.3, 0.6))
+    for adaptive in (LIMITS, FIRST):
+        shared = fly_pair(24, True, adaptive, fusion=True, since=3.0, fovs=same)
+        print(f"\n{adaptive.flies} policy, the same start: shared {shared.mean():.2f}")
+        assert np.mean(shared < 0.5) >= 0.9, shared.round(2)
+
+
+LATTICE = GRID_40.centres().reshape(-1, 2)  # a particle at every cell's centre, held still
+
+
+def test_what_the_fleet_saw_a_step_ago_counts_as_fresh_as_what_it_saw_itself():
+    # Every particle known at t = 0 (the fusion's reference); then its own view A at every
+    # step, and the fleet's sets a step late with the view B of another observer too: B's
+    # particles, seen a step before A's last batch, are no staler than A's, so the window
+    # over B scores as the one over A (the need is in the particles seen last at t = 0,
+    # around them and elsewhere). Measured at the batch's time, B's would need
+    # 1 - exp(-0.1 / 2) each more.
+    a, b = ((0.5, 0.4), MOTION), ((1.5, 0.7), MOTION)  # rectangles on cell edges
+    ids = np.arange(len(LATTICE))
+    for adaptive in (LIMITS, replace(FIRST, weights=STALE_ONLY)):
+        pilot = AdaptivePilot("o1", SIZE, BOX, adaptive, Clock())
+        pilot.take_sets(sets_of(ids, LATTICE, 0.0))
+        for k in range(11):
+            t = k * STEP
+            if k:
+                fused = in_view(LATTICE, a) | in_view(LATTICE, b)
+                positions = np.where(fused[:, None], LATTICE, np.nan)
+                pilot.take_sets(sets_of(ids, positions, round(t - STEP, 6)))
+            seen = in_view(LATTICE, a)
+            pilot.memory.saw(ids[seen], LATTICE[seen], t)
+            pilot.learned.own(ids[seen], LATTICE[seen], t, *a)
+        scores = pilot.need(1.0)
+        over_a, over_b = scores[9, 7], scores[29, 13]  # cells (0.475, 0.375), (1.475, 0.675)
+        assert over_b == pytest.approx(over_a, rel=1e-9), (over_a, over_b)
+        assert over_a < 0.5 * scores.max()  # the need is elsewhere
 
 
 # --------------------------------------------------------------------------------------
