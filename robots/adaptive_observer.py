@@ -370,10 +370,8 @@ class AdaptiveSettings:
     max_speed: float  # domain units per world time unit
     max_turn_rate: float  # rad per world time unit
     endurance: float = math.inf  # world time units aloft
-    # "first" by default: live, its observers keep apart by their claims, and the learned
-    # policy's did not reliably (docs/coverage.md "Live observers" has the runs).
-    flies: str = "first"  # one of POLICIES
-    weights: NeedWeights = FIRST_NEEDS
+    flies: str = "learned"  # one of POLICIES
+    weights: NeedWeights = STALE_ONLY
     goal_weight: float = 1.0
     goal_radius: float = 0.2  # domain units
     policy: Policy = field(default_factory=Policy)
@@ -844,7 +842,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar=("CONFIDENCE", "STALE", "BOUNDARY", "GOAL"),
         help="weights of the four needs: low confidence, unseen for long, set boundary, near "
-        "a boat's goal (default: 1 1 1 1 with --policy first, 0 1 0 1 with learned)",
+        "a boat's goal (default: 0 1 0 1 with --policy learned, 1 1 1 1 with first)",
     )
     group.add_argument(
         "--stale-time",

@@ -2,9 +2,10 @@
 --adaptive` processes that start with most of their fields of view shared.
 
 They publish claims, read each other's (and refuse a malformed or forged one), fly apart once
-the fusion's sets arrive, and the fusion fuses what both see. The control run ignores the
-claims (``--claim-timeout 0``): the two then share most of their view. Waits are on output lines and
-received messages with timeouts, never fixed sleeps.
+the fusion's sets arrive, and the fusion fuses what both see; with either policy (the learned
+one, the default, and the first). The control run ignores the claims (``--claim-timeout 0``):
+the two then share most of their view. Waits are on output lines and received messages with
+timeouts, never fixed sleeps.
 """
 
 from __future__ import annotations
@@ -26,12 +27,10 @@ TIMEOUT = 3 * DEFAULT_TIMEOUT
 DT, RATE, STEPS = 0.1, 10.0, 60  # 6 s of world time 0..6
 FOV1 = (0.3, 0.8, 0.3, 0.6)  # 0.5 x 0.3 each: together 15% of the domain
 FOV2 = (0.5, 1.0, 0.35, 0.65)  # 50% of FOV1 shared
-# The first policy (--policy first), from t = 3, with claims: o2 sees less than half of o1's
-# view at 90% of the times, and under 30% of it on average (with the claims ignored: 98%).
-# Repeated runs give one of two outcomes, by timing: 6-8% on average (most runs) or 19%,
-# peaking at 31%. The learned policy (--policy learned) is run too, and every check but the
-# shared view holds for it; its shared view is printed, not asserted: in 5 runs it was 4%
-# to 88% on average (docs/coverage.md, "Live observers").
+# Both policies, from t = 3, with claims: o2 sees less than half of o1's view at 90% of the
+# times, and under 30% of it on average (the first policy with the claims ignored: 98%).
+# The runs are not deterministic (timing); docs/coverage.md, "Live observers", has the
+# shares of repeated runs of each.
 SHARED_BELOW, MOST, MEAN_BELOW = 0.5, 0.9, 0.3
 
 
@@ -170,12 +169,12 @@ def test_two_adaptive_observers_keep_apart_and_are_fused(
     below = int((share < SHARED_BELOW).sum())
     arm = f"{policy} policy, " + ("claims ignored" if ignore_claims else "claims")
     print(
-        f"\n{arm}: from t = 3, o2 sees {share.mean():.0%} of o1's view on average; "
-        f"below {SHARED_BELOW:.0%} at {below} of {len(share)} times"
+        f"\n{arm}: from t = 3, o2 sees {share.mean():.0%} of o1's view on average, "
+        f"{share.max():.0%} at most; below {SHARED_BELOW:.0%} at {below} of {len(share)} times"
     )  # docs/coverage.md quotes this line (pytest -s)
     if ignore_claims:  # the control: the test can tell claims that work from none
         assert share.mean() > 0.5, share.round(2)
-    elif policy == "first":
+    else:
         assert np.mean(share < SHARED_BELOW) >= MOST, share.round(2)
         assert share.mean() < MEAN_BELOW, share.round(2)
     first = inbox.batches["o1"][times[0]].field_of_view

@@ -15,6 +15,7 @@ import pytest
 
 from robots import coverage
 from robots.adaptive_observer import (
+    FIRST_NEEDS,
     STALE_ONLY,
     AdaptiveLink,
     AdaptivePilot,
@@ -39,10 +40,10 @@ from swarm.wire.schemas import ObserverClaim, SchemaError
 
 BOX = ((0.0, 2.0), (0.0, 1.0))  # the double gyre's domain
 SIZE = (0.5, 0.3)
-LIMITS = AdaptiveSettings(  # the learned policy
-    max_speed=0.5, max_turn_rate=math.pi, flies="learned", weights=STALE_ONLY
+LIMITS = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi)  # the default, learned policy
+FIRST = AdaptiveSettings(  # the first policy
+    max_speed=0.5, max_turn_rate=math.pi, flies="first", weights=FIRST_NEEDS
 )
-FIRST = AdaptiveSettings(max_speed=0.5, max_turn_rate=math.pi)  # the default, first policy
 
 
 def claim(**overrides) -> ObserverClaim:
