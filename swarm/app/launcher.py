@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from estimator.compiled import warm_up
 from swarm.app import run_summary
 from swarm.app import scenario as scenario_mod
 from swarm.app.children import POLL, Child, LineSink, kill_all, stop_group, wait_ready
@@ -180,6 +181,12 @@ class Launcher:
         return child
 
     def _start_all(self) -> None:
+        # Compiled once here: the services would otherwise each compile the estimator's
+        # passes at once on a machine that never ran them (seconds each, within their ready
+        # timeout); after that every process loads them from the cache.
+        started = time.monotonic()
+        warm_up()
+        log.debug("estimator's compiled passes ready in %.1f s", time.monotonic() - started)
         stages = (scenario_mod.STAGE_ROUTER, scenario_mod.STAGE_SERVICES, scenario_mod.STAGE_WORLD)
         for stage in stages:
             batch = [
