@@ -271,6 +271,7 @@ def measure_scale(trajectory: np.ndarray, params: dict, today: bool = False) -> 
     ``today``: the reference arithmetic (``TODAY``)."""
     if today:
         params = {**params, "precision": TODAY["precision"]}
+    warm_up()  # as a service does at its start (measure_estimator)
     memory = memory_start()
     estimator = OnlineCoherentSets(**params)
     begin = time.perf_counter()
