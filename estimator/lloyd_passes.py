@@ -60,7 +60,7 @@ def label_sums(points_t, labels, k):  # pragma: no cover - compiled
 def relabel(points_t, centers, labels, sums, counts):  # pragma: no cover - compiled
     """Give every point its nearest of ``centers``, in place: ``labels``, and the sums and
     counts those labels had, change by the points that changed set. Returns how many did."""
-    d, n = points_t.shape
+    n = points_t.shape[1]
     nearest = np.empty(n, labels.dtype)
     nearest_into(points_t, centers, nearest, np.empty(n))
     changed = 0
@@ -69,12 +69,18 @@ def relabel(points_t, centers, labels, sums, counts):  # pragma: no cover - comp
         if new != old:
             changed += 1
             labels[i] = new
-            counts[new] += 1
-            counts[old] -= 1
-            for a in range(d):
-                sums[new, a] += points_t[a, i]
-                sums[old, a] -= points_t[a, i]
+            _move(points_t, i, new, old, sums, counts)
     return changed
+
+
+@njit(cache=True, nogil=True)
+def _move(points_t, i, new, old, sums, counts):  # pragma: no cover - compiled
+    """Point i leaves set ``old`` for ``new``: the sets' sums and counts follow."""
+    counts[new] += 1
+    counts[old] -= 1
+    for a in range(points_t.shape[0]):
+        sums[new, a] += points_t[a, i]
+        sums[old, a] -= points_t[a, i]
 
 
 @njit(cache=True, nogil=True)
@@ -174,11 +180,7 @@ def lloyd_bounded(points_t, start, max_iter, slack):  # pragma: no cover - compi
             if new != old:
                 changed += 1
                 labels[i] = new
-                counts[new] += 1
-                counts[old] -= 1
-                for a in range(d):
-                    sums[new, a] += points_t[a, i]
-                    sums[old, a] -= points_t[a, i]
+                _move(points_t, i, new, old, sums, counts)
         if changed == 0:
             break
     return labels, centers, sums, counts
