@@ -466,6 +466,7 @@ class FusionService:
                 with self._lock:
                     self._counts["catch_ups"] += 1
                 self._fill_gap("the fused stream")
+                applied = -1  # its replay may have added sources to wait for
                 continue
             if isinstance(item, _Retrack):
                 self._retrack(item)
@@ -473,6 +474,7 @@ class FusionService:
                 continue
             if item is not _LIVE_CHANGED and self._gaps.missed(item[0], item[1].seq):
                 self._fill_gap(item[0])
+                applied = -1  # as after a catch-up
             released: list[Snapshot] = []
             with self._live_lock:
                 version, live = self._live_version, tuple(self._live)
@@ -516,6 +518,10 @@ class FusionService:
             for source, key in self._replayed
             if fused is None or key > time_key(fused)
         } | {(source, step.key) for step in plan for source, _ in step.messages}
+        # A replayed source has sent data: the next live times wait for it, as the run
+        # that heard it live would (else a resumed fusion released its first live time
+        # with whichever message came first, and dropped the others as late).
+        self._reported.update(source for step in plan for source, _ in step.messages)
         snapshots = 0
         last: Snapshot | None = None
         for step in plan:

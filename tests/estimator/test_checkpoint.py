@@ -485,3 +485,44 @@ def test_the_replay_assembles_the_history_by_world_time_as_the_live_run_did(gyre
         assert dict(got.source_stamps) == dict(want.source_stamps)
     assert service.stats()["resumed"]["live_duplicates"] == 1
     assert service.stats()["resumed"]["replayed_snapshots"] == 3  # steps 4..6; 7, 8 live
+
+
+def test_after_the_replay_the_first_live_time_waits_for_every_source_the_history_had(gyre):
+    """A resumed service has heard every replayed source: its first live world time waits
+    for all of them, as the uninterrupted run's does, and is not released with the message
+    that happened to come first (the others then dropped as late)."""
+    ids = np.arange(N)
+    halves = {"a": ids < 70, "b": ids >= 50}
+
+    def sent(step, name):
+        positions = gyre[step][halves[name]]
+        seen = ~np.isnan(positions).any(axis=1)
+        return observation(name, step * 0.5, ids[halves[name]][seen], positions[seen])
+
+    live = SnapshotAssembler(min_observed=10)
+    live.set_live({"observer/a", "observer/b"})
+    whole = [s for step in range(9) for name in "ab" for s in live.add(sent(step, name))]
+    fuser = Fuser(make())
+    for snapshot in whole[:4]:
+        fuser.fuse(snapshot)
+    checkpoint = ck.decode(ck.encode(fuser.checkpoint(whole[3])))
+    service = FusionService(None, Fuser(make()), SnapshotAssembler(min_observed=10))
+    service.resume_from(checkpoint, checkpoint.build_estimator())
+    service._replay = [
+        (source_name(m), m) for step in range(4, 7) for m in (sent(step, "a"), sent(step, "b"))
+    ]
+    service._live = {"observer/a": None, "observer/b": None}
+    for step in (7, 8):
+        for name in "ab":  # a's message of each time comes first
+            message = sent(step, name)
+            service._inbox.put((source_name(message), message))
+    service._inbox.put(fusion_module._STOP)
+    service._assemble_loop()
+    resumed = []
+    while not service._work.empty():
+        resumed.append(service._work.get_nowait())
+
+    assert [s.index for s in resumed] == [4, 5, 6, 7, 8]
+    for want, got in zip(whole[4:], resumed, strict=True):
+        assert dict(got.source_stamps) == dict(want.source_stamps), got.t
+    assert service.stats()["late_dropped"] == 0
