@@ -435,6 +435,11 @@ def compare_at(n: int, settings: Settings, with_deeptime: bool) -> list[dict]:
     return rows
 
 
+def snapshot_aris(labels: np.ndarray, reference: np.ndarray) -> list[float]:
+    """ARI of two runs' labels, snapshot by snapshot."""
+    return [float(adjusted_rand_score(a, b)) for a, b in zip(labels, reference, strict=True)]
+
+
 def scale_run(settings: Settings, n: int) -> dict:
     """The default solver over a whole run of n particles, beside the floor and beside
     today's solver (``TODAY``) on the same snapshots."""
@@ -445,12 +450,14 @@ def scale_run(settings: Settings, n: int) -> dict:
     log.info("scale: %d updates of the default solver, then of today's", len(times) - 1)
     measured = run_isolated(measure_scale, trajectory, params)
     today = run_isolated(measure_scale, trajectory, params, True)
+    # The labels' own sensitivity: today's solver again, on the positions rounded to single
+    # precision (as the fast path's float32 blocks see them). Where this agreement is low,
+    # sets are forming and a rounding moves boundary particles, whatever the arithmetic.
+    rounded = run_isolated(measure_scale, trajectory.astype(np.float32).astype(float), params, True)
     updates = np.asarray(measured["update_s"]) * 1e3
     floor = np.asarray(measured["floor_s"]) * 1e3
-    aris = [
-        float(adjusted_rand_score(a, b))
-        for a, b in zip(measured["labels"], today["labels"], strict=True)
-    ]
+    aris = snapshot_aris(measured["labels"], today["labels"])
+    rounded_aris = snapshot_aris(rounded["labels"], today["labels"])
     return {
         "n": n,
         "solver": DEFAULTS["solver"],
@@ -467,6 +474,9 @@ def scale_run(settings: Settings, n: int) -> dict:
         "ari_vs_today_min": min(aris),
         "ari_vs_today_mean": float(np.mean(aris)),
         "ari_vs_today_final": aris[-1],
+        "ari_today_rounded_min": min(rounded_aris),
+        "ari_today_rounded_final": rounded_aris[-1],
+        "ari_today_rounded_at_worst": rounded_aris[int(np.argmin(aris))],
         "eig_err_vs_today": float(np.abs(measured["eigenvalues"] - today["eigenvalues"]).max()),
         "reference_ms": measured["reference_s"] * 1e3,
         "total_s": measured["total_s"],
@@ -652,8 +662,9 @@ def markdown(results: dict) -> str:
         "",
         "| n | snapshots | update median (ms) | p95 (ms) | max (ms) | floor median (ms) "
         "| update / floor | today's median (ms) | ARI vs today min / mean / final "
+        "| today vs today on float32-rounded positions: ARI min / at the worst above "
         "| max abs err rho^2 vs today | peak MiB (abs) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|",
     ]
     for s in (results["scale"], results.get("large")):
         if s is None:
@@ -663,7 +674,9 @@ def markdown(results: dict) -> str:
             f"| {s['update_ms_p95']:.1f} | {s['update_ms_max']:.1f} | {s['floor_ms_median']:.1f} "
             f"| {s['floor_ratio']:.2f} | {s['today_update_ms_median']:.1f} "
             f"| {s['ari_vs_today_min']:.4f} / {s['ari_vs_today_mean']:.4f} / "
-            f"{s['ari_vs_today_final']:.4f} | {s['eig_err_vs_today']:.1e} "
+            f"{s['ari_vs_today_final']:.4f} "
+            f"| {s['ari_today_rounded_min']:.4f} / {s['ari_today_rounded_at_worst']:.4f} "
+            f"| {s['eig_err_vs_today']:.1e} "
             f"| {s['peak_abs_mb']:,.0f} |"
         )
     lines += [

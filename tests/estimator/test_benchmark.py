@@ -59,6 +59,9 @@ SCALE_FIELDS = {
     "ari_vs_today_min",
     "ari_vs_today_mean",
     "ari_vs_today_final",
+    "ari_today_rounded_min",
+    "ari_today_rounded_final",
+    "ari_today_rounded_at_worst",
     "eig_err_vs_today",
 }
 TARGET_NAMES = set(benchmark.TARGETS)
@@ -195,6 +198,9 @@ def test_the_default_is_held_to_todays_solver(quick):
         assert run["ari_vs_today_min"] <= run["ari_vs_today_mean"] <= 1.0
         assert run["ari_vs_today_mean"] >= 0.98 and run["ari_vs_today_final"] >= 0.99
         assert 0.0 < run["eig_err_vs_today"] < 1e-3
+        # today's agreement with itself on its positions rounded to float32
+        assert 0.0 < run["ari_today_rounded_min"] <= run["ari_today_rounded_at_worst"] <= 1.0
+        assert run["ari_today_rounded_final"] >= 0.99
 
 
 def test_prints_the_markdown_table(quick):
