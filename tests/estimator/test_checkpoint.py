@@ -433,50 +433,61 @@ def test_restore_assembler_needs_a_fresh_assembler(saved):
         ck.restore_assembler(assembler, ck.load(saved))
 
 
-def test_the_replay_assembles_the_history_by_world_time_as_the_live_run_did(gyre):
-    """FusionService's catch-up without zenoh: the snapshots after a checkpoint, assembled
-    from the history (up to the newest time every source sent, then the live messages
-    that complete the rest; live duplicates of the history skipped), are the snapshots a
-    live assembler made from the same messages."""
+def _sent_by_two_observers(gyre):
+    """``sent(step, name)``: the message observer "a" or "b" sends at a step (two
+    overlapping halves of the particles)."""
     ids = np.arange(N)
-    left, right = ids < 70, ids >= 50  # two overlapping observers
+    halves = {"a": ids < 70, "b": ids >= 50}
 
-    def sent(step):
-        out = []
-        for name, mask in (("a", left), ("b", right)):
-            positions = gyre[step][mask]
-            seen = ~np.isnan(positions).any(axis=1)
-            out.append(observation(name, step * 0.5, ids[mask][seen], positions[seen]))
-        return out
+    def sent(step, name):
+        positions = gyre[step][halves[name]]
+        seen = ~np.isnan(positions).any(axis=1)
+        return observation(name, step * 0.5, ids[halves[name]][seen], positions[seen])
 
-    live_sources = {"observer/a", "observer/b"}
+    return sent
+
+
+def _uninterrupted(sent) -> list:
+    """The snapshots of steps 0..8 a live assembler makes of both observers' messages."""
     live = SnapshotAssembler(min_observed=10)
-    live.set_live(live_sources)
-    whole = [s for step in range(9) for m in sent(step) for s in live.add(m)]
+    live.set_live({"observer/a", "observer/b"})
+    whole = [s for step in range(9) for name in "ab" for s in live.add(sent(step, name))]
     assert [s.index for s in whole] == list(range(9))
+    return whole
 
+
+def _resumed(whole, replay, live_messages):
+    """FusionService's catch-up without zenoh: resumed from a checkpoint after ``whole[3]``,
+    it replays the history ``replay`` and then takes ``live_messages`` in its assembler
+    thread; the service and the snapshots it sent to its estimator."""
     fuser = Fuser(make())
     for snapshot in whole[:4]:
         fuser.fuse(snapshot)
     checkpoint = ck.decode(ck.encode(fuser.checkpoint(whole[3])))
     service = FusionService(None, Fuser(make()), SnapshotAssembler(min_observed=10))
     service.resume_from(checkpoint, checkpoint.build_estimator())
-
-    # History: a's up to step 8, b's up to step 6 (it answered first); then live: b's
-    # steps 6 (already in its history), 7 and 8.
-    def sourced(messages):
-        return [(source_name(m), m) for m in messages]
-
-    service._replay = sourced(m for step in range(4, 9) for m in sent(step) if m.observer == "a")
-    service._replay += sourced(m for step in range(4, 7) for m in sent(step) if m.observer == "b")
-    service._live = set(live_sources)
-    for step in (6, 7, 8):
-        service._inbox.put(*sourced([sent(step)[1]]))
+    service._replay = [(source_name(m), m) for m in replay]
+    service._live = {"observer/a": None, "observer/b": None}
+    for message in live_messages:
+        service._inbox.put((source_name(message), message))
     service._inbox.put(fusion_module._STOP)
     service._assemble_loop()
     resumed = []
     while not service._work.empty():
         resumed.append(service._work.get_nowait())
+    return service, resumed
+
+
+def test_the_replay_assembles_the_history_by_world_time_as_the_live_run_did(gyre):
+    """The snapshots after a checkpoint, assembled from the history (up to the newest time
+    every source sent, then the live messages that complete the rest; live duplicates of
+    the history skipped), are the snapshots a live assembler made from the same messages."""
+    sent = _sent_by_two_observers(gyre)
+    whole = _uninterrupted(sent)
+    # History: a's up to step 8, b's up to step 6 (it answered first); then live: b's
+    # steps 6 (already in its history), 7 and 8.
+    replay = [sent(step, "a") for step in range(4, 9)] + [sent(step, "b") for step in range(4, 7)]
+    service, resumed = _resumed(whole, replay, [sent(step, "b") for step in (6, 7, 8)])
 
     assert [s.index for s in resumed] == [4, 5, 6, 7, 8]
     for want, got in zip(whole[4:], resumed, strict=True):
@@ -491,36 +502,13 @@ def test_after_the_replay_the_first_live_time_waits_for_every_source_the_history
     """A resumed service has heard every replayed source: its first live world time waits
     for all of them, as the uninterrupted run's does, and is not released with the message
     that happened to come first (the others then dropped as late)."""
-    ids = np.arange(N)
-    halves = {"a": ids < 70, "b": ids >= 50}
-
-    def sent(step, name):
-        positions = gyre[step][halves[name]]
-        seen = ~np.isnan(positions).any(axis=1)
-        return observation(name, step * 0.5, ids[halves[name]][seen], positions[seen])
-
-    live = SnapshotAssembler(min_observed=10)
-    live.set_live({"observer/a", "observer/b"})
-    whole = [s for step in range(9) for name in "ab" for s in live.add(sent(step, name))]
-    fuser = Fuser(make())
-    for snapshot in whole[:4]:
-        fuser.fuse(snapshot)
-    checkpoint = ck.decode(ck.encode(fuser.checkpoint(whole[3])))
-    service = FusionService(None, Fuser(make()), SnapshotAssembler(min_observed=10))
-    service.resume_from(checkpoint, checkpoint.build_estimator())
-    service._replay = [
-        (source_name(m), m) for step in range(4, 7) for m in (sent(step, "a"), sent(step, "b"))
-    ]
-    service._live = {"observer/a": None, "observer/b": None}
-    for step in (7, 8):
-        for name in "ab":  # a's message of each time comes first
-            message = sent(step, name)
-            service._inbox.put((source_name(message), message))
-    service._inbox.put(fusion_module._STOP)
-    service._assemble_loop()
-    resumed = []
-    while not service._work.empty():
-        resumed.append(service._work.get_nowait())
+    sent = _sent_by_two_observers(gyre)
+    whole = _uninterrupted(sent)
+    replay = [sent(step, name) for step in range(4, 7) for name in "ab"]
+    # Live: a's message of each later time comes first.
+    service, resumed = _resumed(
+        whole, replay, [sent(step, name) for step in (7, 8) for name in "ab"]
+    )
 
     assert [s.index for s in resumed] == [4, 5, 6, 7, 8]
     for want, got in zip(whole[4:], resumed, strict=True):
