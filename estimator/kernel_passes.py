@@ -1,8 +1,8 @@
 """The Gaussian kernel block in single precision, compiled (numba): distances and exp fused.
 
 A snapshot's n x m kernel block is most of an update's element-wise work. numpy makes it in
-passes (a product for the exponents, an exp over the block) and its float32 exp runs at
-about 1.3 ns per entry here; compiled, each block of rows is made while it is in the cache,
+passes (a product for the exponents, an exp over the block; tools/update_pieces.py times
+it beside this one); compiled, each block of rows is made while it is in the cache,
 from distances summed directly (no |a|^2 - 2 a.b + |b|^2 cancellation, so an entry is never
 above 1), with an exp the compiler vectorises.
 

@@ -79,8 +79,8 @@ class GaussianKernel:
 def augmented_gaussian(a: np.ndarray, b: np.ndarray, scale: float, dtype: type) -> np.ndarray:
     """[exp(scale |a_i - b_j|^2)] from one matrix product on augmented coordinates
     [a, |a|^2, 1] . [-2 scale b, scale, scale |b|^2] (every exponent), then one exp in place:
-    the double-precision path (in single precision the compiled block is 20 times nearer
-    the formula, tools/update_pieces.py times the two)."""
+    the double-precision path (in single precision the compiled block is nearer the formula,
+    its distances summed without this cancellation; tools/update_pieces.py times the two)."""
     d = a.shape[1]
     left = np.empty((a.shape[0], d + 2), dtype)
     left[:, :d], left[:, d], left[:, d + 1] = a, (a * a).sum(axis=1), 1.0

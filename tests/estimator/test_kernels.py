@@ -55,8 +55,7 @@ def test_gaussian_gram_in_single_precision_is_the_formula_rounded(period):
     """The compiled float32 block (kernel_passes) against the double formula: each entry's
     relative error within 5e-7 (1 + |exponent|) (float32 coordinates round the exponent,
     so the error grows with it) and 4e-7 absolute, 0 below e^-87, never above 1; far from
-    the origin (coordinates of 1e5, as a projected map's) as accurate. The float32 path it
-    replaced (one product on augmented coordinates) was 20 times further off here."""
+    the origin (coordinates of 1e5, as a projected map's) as accurate."""
     rng = np.random.default_rng(3)
     a, b = rng.uniform(-3.0, 3.0, size=(1000, 2)), rng.uniform(-3.0, 3.0, size=(37, 2))
     sigma = 0.4  # exponents from 0 to about -225: past e^-87 as well
