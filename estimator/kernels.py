@@ -1,8 +1,8 @@
 """Kernels on particle positions: Gaussian (optionally periodic per axis) and polynomial.
 
-A kernel is a small frozen object with one method, ``gram(a, b, dtype)``, giving the matrix
-``[k(a_i, b_j)]`` in that floating type. Both solvers use only that, so adding a kernel
-means adding a class.
+A kernel is a small frozen object with one method, ``gram(a, b, dtype, out=None)``, giving
+the matrix ``[k(a_i, b_j)]`` in that floating type (made in ``out`` when one is given). Both
+solvers use only that, so adding a kernel means adding a class.
 """
 
 from __future__ import annotations
@@ -54,9 +54,12 @@ class GaussianKernel:
     sigma: float
     period: tuple[float | None, ...] = ()
 
-    def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        """[k(a_i, b_j)] in ``dtype``. In single precision the compiled block
-        (estimator.kernel_passes: distances and exp fused), in double ``augmented_gaussian``."""
+    def gram(
+        self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """[k(a_i, b_j)] in ``dtype`` (into ``out`` if given). In single precision the compiled
+        block (estimator.kernel_passes: distances and exp fused), in double
+        ``augmented_gaussian``."""
         a, b = embed_periodic(a, self.period), embed_periodic(b, self.period)
         # Distances do not change under a shift: centred on b's mean, the coordinates stay
         # small, so float32 keeps them to a few 1e-7 of the domain (and |a|^2 - 2 a.b + |b|^2
@@ -65,7 +68,8 @@ class GaussianKernel:
         a, b = a - shift, b - shift
         scale = -0.5 / self.sigma**2
         if np.dtype(dtype) == np.float32:
-            out = np.empty((a.shape[0], b.shape[0]), np.float32)
+            if out is None:
+                out = np.empty((a.shape[0], b.shape[0]), np.float32)
             gaussian_block(
                 np.ascontiguousarray(a, np.float32),
                 np.ascontiguousarray(b.T, np.float32),
@@ -73,10 +77,12 @@ class GaussianKernel:
                 out,
             )
             return out
-        return augmented_gaussian(a, b, scale, dtype)
+        return augmented_gaussian(a, b, scale, dtype, out)
 
 
-def augmented_gaussian(a: np.ndarray, b: np.ndarray, scale: float, dtype: type) -> np.ndarray:
+def augmented_gaussian(
+    a: np.ndarray, b: np.ndarray, scale: float, dtype: type, out: np.ndarray | None = None
+) -> np.ndarray:
     """[exp(scale |a_i - b_j|^2)] from one matrix product on augmented coordinates
     [a, |a|^2, 1] . [-2 scale b, scale, scale |b|^2] (every exponent), then one exp in place:
     the double-precision path (in single precision the compiled block is nearer the formula,
@@ -90,7 +96,7 @@ def augmented_gaussian(a: np.ndarray, b: np.ndarray, scale: float, dtype: type) 
         scale,
         scale * (b * b).sum(axis=1),
     )
-    exponent = left @ right.T  # scale |a_i - b_j|^2
+    exponent = np.matmul(left, right.T, out=out)  # scale |a_i - b_j|^2
     # Not clamped at 0: rounding can leave a coincident pair's exponent an ulp above it
     # (k = 1 + 2e-16), no worse than every other entry's rounding, and a clamp would cost
     # another pass over the block.
@@ -104,14 +110,20 @@ class PolynomialKernel:
     degree: int = 2
     coef0: float = 1.0
 
-    def gram(self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        block: np.ndarray = a.astype(dtype, copy=False) @ b.astype(dtype, copy=False).T
+    def gram(
+        self, a: np.ndarray, b: np.ndarray, dtype: type = np.float64, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        block: np.ndarray = np.matmul(
+            a.astype(dtype, copy=False), b.astype(dtype, copy=False).T, out=out
+        )
         block += self.coef0
-        return block**self.degree
+        block **= self.degree
+        return block
 
 
 Kernel = GaussianKernel | PolynomialKernel
-"""What the solvers need of a kernel: ``gram(a, b, dtype)``, the (len(a), len(b)) matrix."""
+"""What the solvers need of a kernel: ``gram(a, b, dtype, out=None)``, the (len(a), len(b))
+matrix."""
 
 
 def make_kernel(

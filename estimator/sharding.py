@@ -40,6 +40,7 @@ from .online import OnlineCoherentSets, value_moments, value_scale_of
 from .solvers import (
     PRECISIONS,
     NystromMap,
+    Workspace,
     _regulariser,
     dominant_pencil,
     feature_products,
@@ -212,6 +213,7 @@ class Shard:
         self._blocks: np.ndarray | None = None  # the same in the snapshot precision
         self._values: np.ndarray | None = None
         self._points: LocalPoints | None = None
+        self._workspace = Workspace()  # each snapshot's features, in the same memory
         self.labels: np.ndarray | None = None
 
     def observe(self, positions: np.ndarray) -> None:
@@ -263,7 +265,8 @@ class Shard:
             zeros = np.zeros
             return SnapshotSums(0, zeros((r, r_y)), zeros((r_y, r_y)), zeros(r), zeros(r_y))
         every = observed.all()
-        features_y = feature_map(positions if every else positions[observed], self.dtype)
+        points = positions if every else positions[observed]
+        features_y = feature_map(points, self.dtype, self._workspace)
         blocks = self._blocks if every else self._blocks[observed]
         cross, gram = feature_products(blocks, features_y)
         features_x = self._features if every else self._features[observed]

@@ -10,7 +10,8 @@ matrix through m landmark particles: O(n m^2) per snapshot. docs/estimator.md.""
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
@@ -126,6 +127,30 @@ def _centred(gram: np.ndarray) -> np.ndarray:
     return gram - gram.mean(axis=0) - gram.mean(axis=1, keepdims=True) + gram.mean()
 
 
+@dataclass
+class Workspace:
+    """Memory for a solver's per-snapshot blocks, kept from one snapshot to the next.
+
+    An update's largest arrays are its n x m blocks. Made afresh at every update, they can
+    land in memory the allocator handed back to the system in between (as it does after
+    larger arrays are freed: the benchmark's floor block did that between updates), and
+    touching it again costs a page fault per 4 KiB; tools/update_pieces.py times the
+    features both ways after such a free. Reused, the pages stay mapped. An array taken
+    from here holds until the same name is asked for again.
+    """
+
+    _buffers: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def array(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        """An uninitialised C-contiguous array of this shape and type, in reused memory."""
+        size = math.prod(shape)
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.dtype != np.dtype(dtype) or buffer.size < size:
+            buffer = np.empty(size, dtype)
+            self._buffers[name] = buffer
+        return buffer[:size].reshape(shape)
+
+
 @dataclass(frozen=True)
 class NystromMap:
     """phi(x) = k(x, Z) R, with R = U Lambda^-1/2 from the landmark Gram K_ZZ = U Lambda U^T,
@@ -145,16 +170,24 @@ class NystromMap:
             raise ValueError("the landmark Gram matrix is zero: the kernel sees no structure")
         return cls(kernel, landmarks, vectors[:, keep] / np.sqrt(eigenvalues[keep]))
 
-    def __call__(self, points: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    def __call__(
+        self, points: np.ndarray, dtype: type = np.float64, workspace: Workspace | None = None
+    ) -> np.ndarray:
+        """The features of ``points`` in ``dtype``: a new array, or with a ``workspace`` one
+        in its memory (valid until the workspace makes features again)."""
         projection: np.ndarray = self.projection.astype(dtype, copy=False)
-        out: np.ndarray = np.empty((points.shape[0], projection.shape[1]), dtype)
+        n, m, r = points.shape[0], self.landmarks.shape[0], projection.shape[1]
+        space = workspace or Workspace()  # without one, every array is new
+        out = space.array("features", (n, r), dtype)
         # Block by block: each kernel block is used while it is still in the cache, instead
         # of an n x m block written to memory and read back (tools/update_pieces.py).
-        for start in range(0, points.shape[0], FEATURE_BLOCK_ROWS):
+        block = space.array("kernel block", (min(n, FEATURE_BLOCK_ROWS), m), dtype)
+        for start in range(0, n, FEATURE_BLOCK_ROWS):
             rows = slice(start, start + FEATURE_BLOCK_ROWS)
-            np.matmul(
-                self.kernel.gram(points[rows], self.landmarks, dtype), projection, out=out[rows]
+            kernel_block = self.kernel.gram(
+                points[rows], self.landmarks, dtype, block[: out[rows].shape[0]]
             )
+            np.matmul(kernel_block, projection, out=out[rows])
         return out
 
 
@@ -222,6 +255,7 @@ class NystromSolver:
         # The reference's features as the snapshot products read them (a copy only if single).
         self._features_x_blocks = self.features_x.astype(self.dtype, copy=False)
         self._digest: str | None = None
+        self._workspace = Workspace()
 
     @property
     def term_size(self) -> int:
@@ -237,7 +271,8 @@ class NystromSolver:
     def _snapshot_features(self, snapshot: np.ndarray, observed: np.ndarray) -> np.ndarray:
         order = self.landmark_order[observed[self.landmark_order]]
         feature_map = NystromMap.build(self.kernel, snapshot[order[: self.n_features]], self.dtype)
-        features = feature_map(snapshot if observed.all() else snapshot[observed], self.dtype)
+        points = snapshot if observed.all() else snapshot[observed]
+        features = feature_map(points, self.dtype, self._workspace)
         if self.centre:
             features -= features.mean(axis=0)
         return features

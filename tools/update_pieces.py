@@ -9,6 +9,9 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
   coordinates and an exp (as it was) and compiled (estimator.kernel_passes);
 - a snapshot's features Phi = k(Y, Z) R from one n x m kernel block and block by block:
   the solver goes block by block (estimator.solvers.NystromMap);
+- the same features after three float64 n x m arrays were made and freed (as the
+  benchmark's floor block did between updates), in new arrays and in reused memory: the
+  solver reuses (estimator.solvers.Workspace), so its pages stay mapped;
 - the membership confidence on the (n, k) layout (as it was) and one centre at a time
   (estimator.confidence.membership_confidence);
 - Lloyd's k-means in numpy (a few whole-array calls per step, as it was) and compiled
@@ -43,15 +46,29 @@ from estimator.clustering import (
 )
 from estimator.confidence import TEMPERATURE, membership_confidence
 from estimator.kernels import augmented_gaussian
+from estimator.solvers import Workspace
 
 
-def median_ms(work: Callable[[], object], repeats: int) -> float:
+def median_ms(
+    work: Callable[[], object], repeats: int, before: Callable[[], object] = lambda: None
+) -> float:
+    """Median CPU ms of ``work``, each run after an untimed call of ``before``."""
     times = []
     for _ in range(repeats):
+        before()
         start = time.thread_time()
         work()
         times.append(time.thread_time() - start)
     return 1e3 * float(np.median(times))
+
+
+def free_large_blocks(n: int, m: int) -> None:
+    """Make three float64 n x m arrays, all alive at once, then free them: what the
+    benchmark's floor block did between updates before it reused its memory. Past the
+    allocator's threshold such frees go back to the system, and the next arrays made
+    fault their pages in again."""
+    blocks = [np.ones((n, m)) for _ in range(3)]
+    del blocks
 
 
 def confidence_by_rows(values: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -139,6 +156,14 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "features, one n x m block": features_whole,
         "features, block by block": lambda: feature_map(snapshot, np.float32),
+        "features after freed blocks, new arrays": (
+            lambda: feature_map(snapshot, np.float32),
+            lambda: free_large_blocks(n, feature_map.landmarks.shape[0]),
+        ),
+        "features after freed blocks, workspace": (
+            lambda: feature_map(snapshot, np.float32, workspace),
+            lambda: free_large_blocks(n, feature_map.landmarks.shape[0]),
+        ),
         "Phi^T Phi, syrk": lambda: scipy.linalg.blas.ssyrk(1.0, features, trans=1, lower=1),
         "Phi^T Phi, gemm": lambda: features.T @ features,
         "confidence, (n, k) rows": lambda: confidence_by_rows(values, centres),
@@ -148,10 +173,12 @@ def main(argv: list[str] | None = None) -> int:
         "warm Lloyd, numpy full searches": lambda: numpy_lloyd(values, warm_start),
         "warm Lloyd, compiled bounded": lambda: lloyd_on(LocalPoints(values), warm_start),
     }
+    workspace = Workspace()
     print(f"n = {n:,}, features {features.shape[1]}, one BLAS thread, median CPU ms:")
     with limited_blas(1):
-        for name, work in rows.items():
-            print(f"  {name:<34} {median_ms(work, args.repeats):8.2f}")
+        for name, row in rows.items():
+            work, before = row if isinstance(row, tuple) else (row, lambda: None)
+            print(f"  {name:<40} {median_ms(work, args.repeats, before):8.2f}")
     return 0
 
 

@@ -195,3 +195,18 @@ def test_make_kernel_rejects_bad_parameters(override, message):
     name = args.pop("name")
     with pytest.raises(ValueError, match=message):
         make_kernel(name, **args)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32], ids=["double", "single"])
+@pytest.mark.parametrize(
+    "kernel",
+    [GaussianKernel(0.8), GaussianKernel(0.8, period=(2.0, None, None)), PolynomialKernel(2, 1.0)],
+    ids=["gaussian", "periodic-gaussian", "polynomial"],
+)
+def test_gram_into_a_given_array_is_the_gram_made_there(points, kernel, dtype):
+    """``out``: the same matrix, bit for bit, made in the caller's memory (whatever it held)."""
+    a, b = points
+    out = np.full((len(a), len(b)), np.nan, dtype)
+    made = kernel.gram(a, b, dtype, out)
+    assert made is out
+    np.testing.assert_array_equal(made, kernel.gram(a, b, dtype))

@@ -8,6 +8,8 @@ import pytest
 from sklearn.metrics import adjusted_rand_score
 
 from estimator import OnlineCoherentSets
+from estimator.kernels import GaussianKernel
+from estimator.solvers import NystromMap, Workspace
 from robots.flows import BickleyJet, DoubleGyre, advect, grid_particles, uniform_particles
 
 SIGMA = 0.75
@@ -210,6 +212,35 @@ def test_single_precision_blocks_keep_the_spectrum_and_the_labels(trajectories, 
     exact, single = fit_pair(trajectory, trajectory.shape[1], precision="single", **params)
     np.testing.assert_allclose(single.eigenvalues_, exact.eigenvalues_, rtol=0, atol=1e-4)
     assert adjusted_rand_score(exact.labels_, single.labels_) == 1.0
+
+
+def test_features_made_in_a_workspace_are_the_features(trajectories):
+    """A workspace changes where the features are made, not what they are: equal to a map
+    without one, in reused memory at the next call, growing when a larger set needs it."""
+    trajectory = trajectories["gyre"]
+    reference = trajectory[0]
+    feature_map = NystromMap.build(GaussianKernel(SIGMA), reference[:20], np.float32)
+    workspace = Workspace()
+    first = feature_map(trajectory[1], np.float32, workspace)
+    np.testing.assert_array_equal(first, feature_map(trajectory[1], np.float32))
+    second = feature_map(trajectory[2], np.float32, workspace)
+    assert np.shares_memory(first, second)
+    np.testing.assert_array_equal(second, feature_map(trajectory[2], np.float32))
+    larger = np.concatenate([trajectory[1], trajectory[2]])
+    grown = feature_map(larger, np.float32, workspace)
+    np.testing.assert_array_equal(grown, feature_map(larger, np.float32))
+
+
+def test_a_snapshot_term_outlives_the_next_snapshot(trajectories):
+    """The terms a solver returns are its own arrays: the next snapshot, made in the same
+    workspace, leaves an earlier term as it was."""
+    trajectory = trajectories["gyre"]
+    solver = OnlineCoherentSets(n_features=20, random_state=0).fit(trajectory[:2]).solver_
+    observed = np.ones(trajectory.shape[1], bool)
+    first = solver.snapshot_term(trajectory[1], observed)
+    kept = first.copy()
+    solver.snapshot_term(trajectory[2], observed)
+    np.testing.assert_array_equal(first, kept)
 
 
 def test_unknown_precision_is_refused_by_name(trajectories):
