@@ -253,16 +253,29 @@ def measure_deeptime(
     }
 
 
-def floor_block(snapshot: np.ndarray, n_features: int, sigma: float) -> float:
-    """Seconds of the bare numpy work an update cannot avoid: the (n, m) float64 Gaussian
-    block of the snapshot against m of its particles, and its (m, m) product K^T K."""
-    start = time.perf_counter()
-    landmarks = snapshot[:n_features]
-    sq = (snapshot * snapshot).sum(axis=1)[:, None] + (landmarks * landmarks).sum(axis=1)[None]
-    sq -= 2.0 * snapshot @ landmarks.T
-    block = np.exp(sq * (-0.5 / sigma**2))
-    block.T @ block
-    return time.perf_counter() - start
+class FloorBlock:
+    """The bare numpy work an update cannot avoid, timed: the (n, m) float64 Gaussian block
+    of a snapshot against m of its particles, and its (m, m) product K^T K.
+
+    Its arrays are made once and reused, as the solver's are (estimator.solvers.Workspace):
+    made afresh, its 16 MB blocks (at 20,000) paid page faults inside the floor, and once
+    freed they left the next update's blocks to fault their pages again."""
+
+    def __init__(self, n: int, n_features: int):
+        self._block = np.empty((n, n_features))
+        self.product = np.empty((n_features, n_features))
+        """K^T K of the last snapshot timed."""
+
+    def seconds(self, snapshot: np.ndarray, sigma: float) -> float:
+        start = time.perf_counter()
+        landmarks = snapshot[: self.product.shape[0]]
+        block = np.matmul(snapshot, -2.0 * landmarks.T, out=self._block)
+        block += (snapshot * snapshot).sum(axis=1)[:, None]
+        block += (landmarks * landmarks).sum(axis=1)[None]
+        block *= -0.5 / sigma**2
+        np.exp(block, out=block)
+        np.matmul(block.T, block, out=self.product)
+        return time.perf_counter() - start
 
 
 def measure_scale(trajectory: np.ndarray, params: dict, today: bool = False) -> dict:
@@ -277,6 +290,7 @@ def measure_scale(trajectory: np.ndarray, params: dict, today: bool = False) -> 
     begin = time.perf_counter()
     estimator.partial_fit(trajectory[0])
     reference_s = time.perf_counter() - begin
+    floor = FloorBlock(trajectory.shape[1], params["n_features"])
     update_s, floor_s, labels, eigenvalues = [], [], [], []
     label_type = np.int8 if params["n_sets"] <= 127 else np.int16
     desc = f"{'today' if today else 'scale'} n={trajectory.shape[1]:,}"
@@ -285,7 +299,7 @@ def measure_scale(trajectory: np.ndarray, params: dict, today: bool = False) -> 
         estimator.partial_fit(snapshot)
         update_s.append(time.perf_counter() - start)
         with threadpool_limits(params["blas_threads"], user_api="blas"):
-            floor_s.append(floor_block(snapshot, params["n_features"], params["sigma"]))
+            floor_s.append(floor.seconds(snapshot, params["sigma"]))
         labels.append(estimator.labels_.astype(label_type))
         eigenvalues.append(estimator.eigenvalues_.copy())
     total_s = time.perf_counter() - begin

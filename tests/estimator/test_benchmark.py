@@ -9,6 +9,7 @@ import io
 import json
 import math
 
+import numpy as np
 import pytest
 
 from estimator import benchmark
@@ -150,6 +151,17 @@ def test_deeptime_matches_exact_offline(quick):
         assert row["eigvec_cos_min"] >= 1 - 1e-6, (n, row["eigvec_cos_min"])
         assert row["ari_vs_exact"] >= 0.99, (n, row["ari_vs_exact"])
         assert -1 <= row["ari_transform_vs_exact"] <= 1
+
+
+def test_the_floor_times_the_gaussian_block_and_its_product():
+    """The floor does the work it is named for, whatever its memory held before."""
+    rng = np.random.default_rng(3)
+    floor = benchmark.FloorBlock(50, 8)
+    for snapshot in rng.uniform(0.0, 2.0, size=(2, 50, 2)):
+        assert floor.seconds(snapshot, sigma=0.75) > 0.0
+    gaps = snapshot[:, None, :] - snapshot[None, :8, :]
+    block = np.exp(-(gaps**2).sum(axis=2) / (2 * 0.75**2))
+    np.testing.assert_allclose(floor.product, block.T @ block, rtol=1e-12)
 
 
 def test_targets_follow_the_measurements(quick):
