@@ -447,7 +447,7 @@ class OnlineCoherentSets(BaseEstimator):
             )
         if np.isinf(snapshot).any():
             raise ValueError("snapshot holds inf; mark an unobserved particle with a NaN row")
-        observed = ~np.isnan(snapshot).any(axis=1)
+        observed = observed_rows(snapshot)
         if not observed.any():
             raise ValueError("snapshot observes no particle (every row is NaN)")
 
@@ -496,6 +496,15 @@ class OnlineCoherentSets(BaseEstimator):
                 "OnlineCoherentSets needs the reference snapshot and at least one later "
                 "snapshot before it has coherent sets"
             )
+
+
+def observed_rows(points: np.ndarray) -> np.ndarray:
+    """Which rows hold no NaN (True: the particle was observed). Column by column: numpy's
+    ``any(axis=1)`` over rows of two values is several times slower (tools/update_pieces.py)."""
+    missing = np.isnan(points[:, 0])
+    for column in points.T[1:]:
+        missing |= np.isnan(column)
+    return ~missing
 
 
 def _value_scale(values: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ from threadpoolctl import threadpool_limits
 from .accumulator import RunningMean
 from .clustering import Assignment, LocalPoints, cluster_points
 from .kernels import Kernel
-from .online import OnlineCoherentSets, value_moments, value_scale_of
+from .online import OnlineCoherentSets, observed_rows, value_moments, value_scale_of
 from .solvers import (
     PRECISIONS,
     NystromMap,
@@ -224,7 +224,7 @@ class Shard:
                 f"a shard of {self.index.size} particles got rows of shape {positions.shape}"
             )
         self._positions = positions
-        self._observed = ~np.isnan(positions).any(axis=1)
+        self._observed = observed_rows(positions)
         if self._reference is None:
             if not self._observed.all():
                 raise ValueError("every particle must be observed at the reference time")

@@ -12,6 +12,8 @@ On double-gyre values and features of n particles, one BLAS thread, the median C
 - the same features after three float64 n x m arrays were made and freed (as the
   benchmark's floor block did between updates), in new arrays and in reused memory: the
   solver reuses (estimator.solvers.Workspace), so its pages stay mapped;
+- the rows of a snapshot that hold no NaN, by ``any(axis=1)`` and column by column
+  (estimator.online.observed_rows);
 - the membership confidence on the (n, k) layout (as it was) and one centre at a time
   (estimator.confidence.membership_confidence);
 - Lloyd's k-means in numpy (a few whole-array calls per step, as it was) and compiled
@@ -46,6 +48,7 @@ from estimator.clustering import (
 )
 from estimator.confidence import TEMPERATURE, membership_confidence
 from estimator.kernels import augmented_gaussian
+from estimator.online import observed_rows
 from estimator.solvers import Workspace
 
 
@@ -164,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
             lambda: feature_map(snapshot, np.float32, workspace),
             lambda: free_large_blocks(n, feature_map.landmarks.shape[0]),
         ),
+        "observed rows, any(axis=1)": lambda: ~np.isnan(snapshot).any(axis=1),
+        "observed rows, column by column": lambda: observed_rows(snapshot),
         "Phi^T Phi, syrk": lambda: scipy.linalg.blas.ssyrk(1.0, features, trans=1, lower=1),
         "Phi^T Phi, gemm": lambda: features.T @ features,
         "confidence, (n, k) rows": lambda: confidence_by_rows(values, centres),

@@ -10,6 +10,7 @@ from sklearn.exceptions import NotFittedError
 
 from estimator import OnlineCoherentSets
 from estimator.accumulator import RunningMean
+from estimator.online import observed_rows
 from robots.flows import DoubleGyre, advect, uniform_particles
 
 N = 80
@@ -442,6 +443,16 @@ def test_get_and_set_params():
     assert est.get_params()["sigma"] == 0.3 and est.solver == "exact"
     with pytest.raises(ValueError, match="bandwidth"):
         est.set_params(bandwidth=1.0)
+
+
+@pytest.mark.parametrize("dims", [1, 2, 3])
+def test_observed_rows_are_the_rows_without_a_nan(dims):
+    rng = np.random.default_rng(dims)
+    points = rng.normal(size=(200, dims))
+    points[rng.random(points.shape) < 0.1] = np.nan
+    points[3] = np.inf  # an infinite row is observed (the update refuses it by name)
+    expected = np.array([not any(np.isnan(value) for value in row) for row in points])
+    np.testing.assert_array_equal(observed_rows(points), expected)
 
 
 # ---------------------------------------------------------------- predict, transform
