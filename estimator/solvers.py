@@ -146,7 +146,9 @@ class Workspace:
         size = math.prod(shape)
         buffer = self._buffers.get(name)
         if buffer is None or buffer.dtype != np.dtype(dtype) or buffer.size < size:
-            buffer = np.empty(size, dtype)
+            # A quarter more than asked: the observed count and the feature rank move a
+            # little between snapshots, and each new largest would otherwise reallocate.
+            buffer = np.empty(size + size // 4, dtype)
             self._buffers[name] = buffer
         return buffer[:size].reshape(shape)
 
@@ -183,11 +185,11 @@ class NystromMap:
         # of an n x m block written to memory and read back (tools/update_pieces.py).
         block = space.array("kernel block", (min(n, FEATURE_BLOCK_ROWS), m), dtype)
         for start in range(0, n, FEATURE_BLOCK_ROWS):
-            rows = slice(start, start + FEATURE_BLOCK_ROWS)
+            stop = min(start + FEATURE_BLOCK_ROWS, n)
             kernel_block = self.kernel.gram(
-                points[rows], self.landmarks, dtype, block[: out[rows].shape[0]]
+                points[start:stop], self.landmarks, dtype, block[: stop - start]
             )
-            np.matmul(kernel_block, projection, out=out[rows])
+            np.matmul(kernel_block, projection, out=out[start:stop])
         return out
 
 
