@@ -721,7 +721,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scale-only",
         action="store_true",
         help="only the paper's scale (n = 20,000, 200 updates, against today's solver): "
-        "about 2 min, for other seeds",
+        "1-2 min, for other seeds",
     )
     parser.add_argument(
         "--deeptime-blas-threads",
