@@ -139,6 +139,10 @@ class Workspace:
     from here holds until the same name is asked for again.
     """
 
+    spare: float = 0.25
+    """Room made beyond what is asked when a buffer grows: the observed count and the
+    feature rank move a little between snapshots, and each new largest would otherwise
+    reallocate."""
     _buffers: dict[str, np.ndarray] = field(default_factory=dict)
 
     def array(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
@@ -146,9 +150,7 @@ class Workspace:
         size = math.prod(shape)
         buffer = self._buffers.get(name)
         if buffer is None or buffer.dtype != np.dtype(dtype) or buffer.size < size:
-            # A quarter more than asked: the observed count and the feature rank move a
-            # little between snapshots, and each new largest would otherwise reallocate.
-            buffer = np.empty(size + size // 4, dtype)
+            buffer = np.empty(size + int(size * self.spare), dtype)
             self._buffers[name] = buffer
         return buffer[:size].reshape(shape)
 
@@ -179,7 +181,7 @@ class NystromMap:
         in its memory (valid until the workspace makes features again)."""
         projection: np.ndarray = self.projection.astype(dtype, copy=False)
         n, m, r = points.shape[0], self.landmarks.shape[0], projection.shape[1]
-        space = workspace or Workspace()  # without one, every array is new
+        space = workspace or Workspace(spare=0.0)  # without one, every array is new
         out = space.array("features", (n, r), dtype)
         # Block by block: each kernel block is used while it is still in the cache, instead
         # of an n x m block written to memory and read back (tools/update_pieces.py).

@@ -150,6 +150,11 @@ def main(argv: list[str] | None = None) -> int:
     landmarks = feature_map.landmarks - feature_map.landmarks.mean(axis=0)
     scale = -0.5 / feature_map.kernel.sigma**2
 
+    workspace = Workspace()
+
+    def free_blocks() -> None:
+        free_large_blocks(n, feature_map.landmarks.shape[0])
+
     rows = {
         "kernel block, augmented product": lambda: augmented_gaussian(
             centred, landmarks, scale, np.float32
@@ -161,11 +166,11 @@ def main(argv: list[str] | None = None) -> int:
         "features, block by block": lambda: feature_map(snapshot, np.float32),
         "features after freed blocks, new arrays": (
             lambda: feature_map(snapshot, np.float32),
-            lambda: free_large_blocks(n, feature_map.landmarks.shape[0]),
+            free_blocks,
         ),
         "features after freed blocks, workspace": (
             lambda: feature_map(snapshot, np.float32, workspace),
-            lambda: free_large_blocks(n, feature_map.landmarks.shape[0]),
+            free_blocks,
         ),
         "observed rows, any(axis=1)": lambda: ~np.isnan(snapshot).any(axis=1),
         "observed rows, column by column": lambda: observed_rows(snapshot),
@@ -178,7 +183,6 @@ def main(argv: list[str] | None = None) -> int:
         "warm Lloyd, numpy full searches": lambda: numpy_lloyd(values, warm_start),
         "warm Lloyd, compiled bounded": lambda: lloyd_on(LocalPoints(values), warm_start),
     }
-    workspace = Workspace()
     print(f"n = {n:,}, features {features.shape[1]}, one BLAS thread, median CPU ms:")
     with limited_blas(1):
         for name, row in rows.items():
